@@ -1,0 +1,5 @@
+//! Peers of lodestar's algorithms, called on lodestar's data types, so that a
+//! benchmark or a cross-check runs both on identical input.
+#![deny(missing_docs)]
+
+pub mod opencv_peer;

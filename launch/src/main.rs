@@ -1,0 +1,37 @@
+//! `lodestar`: the command people use. `main` only parses flags and dispatches;
+//! each subcommand lives in its own module.
+
+mod correspondences_csv;
+mod demo;
+mod pose_cmd;
+
+use clap::{Parser, Subcommand};
+
+/// GPS-denied navigation of a UAV from a camera and a map.
+#[derive(Parser)]
+#[command(name = "lodestar", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Camera pose from 2D-3D correspondences (CSV `u,v,x,y,z`), printed as JSON.
+    Pose(pose_cmd::PoseArgs),
+    /// Pose fixes along a synthetic flight over relief, with and without the
+    /// prediction gate, against ground truth.
+    Demo(demo::DemoArgs),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Pose(args) => pose_cmd::run(&args),
+        Command::Demo(args) => demo::run(&args),
+    };
+    if let Err(err) = result {
+        eprintln!("lodestar: error: {err:#}");
+        std::process::exit(1);
+    }
+}

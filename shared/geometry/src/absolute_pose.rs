@@ -1,0 +1,356 @@
+//! Absolute pose from 2D-3D correspondences: the paper's section 2 pipeline.
+//!
+//! `estimate_pose` validates the input, applies the prediction gate when a
+//! prior is given (sec. 5), runs P3P-RANSAC through the small
+//! [`AbsolutePoseEstimator`] adapter, refines the best pose by
+//! Levenberg-Marquardt over its inliers, and finally rejects a fix that
+//! contradicts the prediction.
+
+use nalgebra::{Matrix6, Vector2, Vector3};
+
+use crate::camera::PinholeCamera;
+use crate::error::PoseError;
+use crate::gate::{check_fix_against_prior, gate_correspondences, PosePrior};
+use crate::p3p::{check_sample, P3pSolver};
+use crate::pose::CameraPose;
+use crate::ransac::{ransac, Estimator, RansacOptions, Score};
+use crate::refine::{refine_pose, RefineOptions};
+
+/// Everything `estimate_pose` can be told.
+#[derive(Clone, Copy, Debug)]
+pub struct PoseOptions {
+    /// Reprojection threshold `d` of an inlier, px.
+    pub threshold_px: f64,
+    /// Minimal solver run on each sample.
+    pub solver: P3pSolver,
+    /// Sampling and stopping of RANSAC.
+    pub ransac: RansacOptions,
+    /// Fewest inliers of an accepted fix.
+    pub min_inliers: usize,
+    /// Confidence of the per-correspondence prediction gate (paper: 95%).
+    pub gate_confidence: f64,
+    /// Confidence of the whole-fix check against the prediction.
+    pub fix_confidence: f64,
+    /// Final Levenberg-Marquardt refinement.
+    pub refine: RefineOptions,
+}
+
+impl Default for PoseOptions {
+    fn default() -> Self {
+        Self {
+            // 1 px noise per axis: |e|² / σ² is χ²₂, whose 99% point is 9.21, so d = 3.03 σ.
+            threshold_px: 3.0,
+            solver: P3pSolver::Fast,
+            ransac: RansacOptions::default(),
+            min_inliers: 6,
+            gate_confidence: 0.95,
+            // A rejected fix is a lost measurement: only reject what is very unlikely.
+            fix_confidence: 0.999,
+            refine: RefineOptions::default(),
+        }
+    }
+}
+
+/// A pose fix and how it was reached.
+#[derive(Clone, Debug)]
+pub struct PoseFix {
+    /// The refined pose (`A*`, `b*`).
+    pub pose: CameraPose,
+    /// Indices (into the input) of the inliers of the refined pose.
+    pub inliers: Vec<usize>,
+    /// RANSAC samples drawn.
+    pub iterations: usize,
+    /// Samples rejected as degenerate.
+    pub degenerate_samples: usize,
+    /// P3P solutions scored.
+    pub models_scored: usize,
+    /// Correspondences that entered RANSAC (all of them without a prior).
+    pub gated_count: usize,
+    /// RMS reprojection error over the inliers, px.
+    pub rms_px: f64,
+    /// Covariance of `[ω; δb]` from the refinement (rad, m), when determined.
+    pub covariance: Option<Matrix6<f64>>,
+    /// Squared Mahalanobis distance of the fix from the prior, when there was one.
+    pub prior_mahalanobis_sq: Option<f64>,
+}
+
+/// RANSAC's view of an absolute-pose problem: a subset of correspondences,
+/// their unit bearings, the threshold and the minimal solver.
+pub struct AbsolutePoseEstimator<'a> {
+    camera: &'a PinholeCamera,
+    pixels: &'a [Vector2<f64>],
+    points: &'a [Vector3<f64>],
+    bearings: &'a [Vector3<f64>],
+    subset: &'a [usize],
+    threshold_sq: f64,
+    solver: P3pSolver,
+    inlier_buffer: Vec<usize>,
+}
+
+impl<'a> AbsolutePoseEstimator<'a> {
+    /// An estimator over `subset` of the correspondences. `bearings[i]` must be
+    /// the unit bearing of `pixels[i]`.
+    pub fn new(
+        camera: &'a PinholeCamera,
+        pixels: &'a [Vector2<f64>],
+        points: &'a [Vector3<f64>],
+        bearings: &'a [Vector3<f64>],
+        subset: &'a [usize],
+        threshold_px: f64,
+        solver: P3pSolver,
+    ) -> Self {
+        Self {
+            camera,
+            pixels,
+            points,
+            bearings,
+            subset,
+            threshold_sq: threshold_px * threshold_px,
+            solver,
+            inlier_buffer: Vec::with_capacity(subset.len()),
+        }
+    }
+
+    /// Squared reprojection error of correspondence `i`, infinite behind the camera.
+    #[inline]
+    fn error_sq(&self, pose: &CameraPose, i: usize) -> f64 {
+        match self.camera.project(pose, &self.points[i]) {
+            Some(c) => (self.pixels[i] - c).norm_squared(),
+            None => f64::INFINITY,
+        }
+    }
+
+    /// Input indices of the inliers of `pose` within the subset.
+    pub fn inliers(&self, pose: &CameraPose, out: &mut Vec<usize>) {
+        out.clear();
+        out.extend(
+            self.subset
+                .iter()
+                .copied()
+                .filter(|&i| self.error_sq(pose, i) < self.threshold_sq),
+        );
+    }
+
+    fn triple(&self, sample: &[usize]) -> ([Vector3<f64>; 3], [Vector3<f64>; 3]) {
+        let idx = [
+            self.subset[sample[0]],
+            self.subset[sample[1]],
+            self.subset[sample[2]],
+        ];
+        (idx.map(|i| self.bearings[i]), idx.map(|i| self.points[i]))
+    }
+}
+
+impl Estimator for AbsolutePoseEstimator<'_> {
+    type Model = CameraPose;
+    const SAMPLE_SIZE: usize = 3;
+
+    fn num_data(&self) -> usize {
+        self.subset.len()
+    }
+
+    fn is_degenerate(&self, sample: &[usize]) -> bool {
+        let (b, p) = self.triple(sample);
+        check_sample(&b, &p).is_err()
+    }
+
+    fn generate_models(&mut self, sample: &[usize], models: &mut Vec<CameraPose>) {
+        let (b, p) = self.triple(sample);
+        self.solver.solve(&b, &p, models);
+    }
+
+    fn score(&self, pose: &CameraPose, bound: &Score) -> Score {
+        let mut inliers = 0;
+        let mut cost = 0.0;
+        for &i in self.subset {
+            let e = self.error_sq(pose, i);
+            if e < self.threshold_sq {
+                inliers += 1;
+                cost += e;
+            } else {
+                cost += self.threshold_sq;
+            }
+            if cost > bound.cost {
+                break;
+            }
+        }
+        Score { inliers, cost }
+    }
+
+    fn local_optimize(&mut self, pose: &CameraPose, _score: &Score) -> Option<CameraPose> {
+        let mut inliers = std::mem::take(&mut self.inlier_buffer);
+        self.inliers(pose, &mut inliers);
+        let refined = (inliers.len() > 3).then(|| {
+            let opts = RefineOptions {
+                max_iterations: 4,
+                relative_tolerance: 1e-6,
+            };
+            refine_pose(self.camera, self.pixels, self.points, &inliers, pose, &opts).pose
+        });
+        self.inlier_buffer = inliers;
+        refined
+    }
+}
+
+fn check_options(options: &PoseOptions) -> Result<(), PoseError> {
+    let invalid = |name, reason: &str| {
+        Err(PoseError::InvalidOption {
+            name,
+            reason: reason.to_string(),
+        })
+    };
+    if !(options.threshold_px.is_finite() && options.threshold_px > 0.0) {
+        return invalid("threshold", "must be a positive number of pixels");
+    }
+    let p = options.ransac.confidence;
+    if !(p > 0.0 && p < 1.0) {
+        return invalid("confidence", "must be strictly between 0 and 1");
+    }
+    for (name, p) in [
+        ("gate confidence", options.gate_confidence),
+        ("fix confidence", options.fix_confidence),
+    ] {
+        if !(p > 0.0 && p < 1.0) {
+            return invalid(name, "must be strictly between 0 and 1");
+        }
+    }
+    if options.ransac.max_iterations == 0 {
+        return invalid("max iterations", "must be at least 1");
+    }
+    Ok(())
+}
+
+/// Estimates the camera pose from pixel / world-point correspondences.
+///
+/// With a `prior`, correspondences outside its 95% region are dropped before
+/// sampling and a fix that contradicts it is rejected (paper sec. 5).
+pub fn estimate_pose(
+    camera: &PinholeCamera,
+    pixels: &[Vector2<f64>],
+    points: &[Vector3<f64>],
+    options: &PoseOptions,
+    prior: Option<&PosePrior>,
+) -> Result<PoseFix, PoseError> {
+    if !camera.is_valid() {
+        return Err(PoseError::InvalidCamera);
+    }
+    check_options(options)?;
+    if pixels.len() != points.len() {
+        return Err(PoseError::LengthMismatch {
+            pixels: pixels.len(),
+            points: points.len(),
+        });
+    }
+    if let Some(index) = pixels.iter().position(|c| !c.iter().all(|v| v.is_finite())) {
+        return Err(PoseError::NonFinite {
+            index,
+            what: "pixel",
+        });
+    }
+    if let Some(index) = points.iter().position(|r| !r.iter().all(|v| v.is_finite())) {
+        return Err(PoseError::NonFinite {
+            index,
+            what: "world point",
+        });
+    }
+    if pixels.len() < 3 {
+        return Err(PoseError::TooFewCorrespondences {
+            given: pixels.len(),
+        });
+    }
+
+    let subset: Vec<usize> = match prior {
+        Some(prior) => {
+            prior.validate()?;
+            let kept = gate_correspondences(camera, prior, pixels, points, options.gate_confidence);
+            if kept.len() < 3 {
+                return Err(PoseError::TooFewAfterGate {
+                    kept: kept.len(),
+                    total: pixels.len(),
+                });
+            }
+            kept
+        }
+        None => (0..pixels.len()).collect(),
+    };
+    let bearings: Vec<Vector3<f64>> = pixels.iter().map(|c| camera.unit_bearing(c)).collect();
+
+    let mut estimator = AbsolutePoseEstimator::new(
+        camera,
+        pixels,
+        points,
+        &bearings,
+        &subset,
+        options.threshold_px,
+        options.solver,
+    );
+    let outcome = ransac(&mut estimator, &options.ransac);
+    let required = options.min_inliers.max(4);
+    let Some(best) = outcome.model else {
+        if outcome.degenerate_samples == outcome.iterations {
+            return Err(PoseError::Degenerate {
+                samples: outcome.iterations,
+            });
+        }
+        return Err(PoseError::NoConsensus {
+            best_inliers: 0,
+            required,
+            iterations: outcome.iterations,
+        });
+    };
+
+    // Final refinement over the inliers; once more if the inlier set moved.
+    let mut inliers = Vec::new();
+    estimator.inliers(&best, &mut inliers);
+    let mut pose = best;
+    let mut refinement = None;
+    for _ in 0..3 {
+        if inliers.len() < 4 {
+            break;
+        }
+        let r = refine_pose(camera, pixels, points, &inliers, &pose, &options.refine);
+        pose = r.pose;
+        refinement = Some(r);
+        let previous = inliers.len();
+        estimator.inliers(&pose, &mut inliers);
+        if inliers.len() == previous {
+            break;
+        }
+    }
+    if inliers.len() < required {
+        return Err(PoseError::NoConsensus {
+            best_inliers: inliers.len(),
+            required,
+            iterations: outcome.iterations,
+        });
+    }
+    let refinement = refinement.expect("at least 4 inliers were refined");
+    let covariance = refinement.covariance;
+
+    let prior_mahalanobis_sq = match prior {
+        Some(prior) => {
+            let fix_cov = refinement
+                .centre_covariance()
+                .unwrap_or_else(nalgebra::Matrix3::zeros);
+            Some(check_fix_against_prior(
+                prior,
+                &pose.centre,
+                &fix_cov,
+                options.fix_confidence,
+            )?)
+        }
+        None => None,
+    };
+
+    Ok(PoseFix {
+        pose,
+        rms_px: refinement.rms(inliers.len()),
+        inliers,
+        iterations: outcome.iterations,
+        degenerate_samples: outcome.degenerate_samples,
+        models_scored: outcome.models_scored,
+        gated_count: subset.len(),
+        covariance,
+        prior_mahalanobis_sq,
+    })
+}

@@ -1,0 +1,142 @@
+//! RANSAC on the benchmark scene (640x480, f = 554 px, 1000 m over 300 m of
+//! relief, 500 matches, 1 px noise) at 50% and 80% outliers.
+//!
+//! Tolerance, derived: with Gaussian pixel noise σ on the inliers, the
+//! least-squares fix has covariance `σ² (JᵀJ)⁻¹` (the Cramér-Rao bound of
+//! this problem), `J` the Jacobian of the inliers' reprojections at the true
+//! pose. The centre error's squared Mahalanobis distance under the centre
+//! block of that covariance is then χ²₃, so a correct estimator lands inside
+//! the 99.9% ellipsoid (χ²₃ = 16.27) in all but 0.1% of frames. Over 60
+//! frames we allow 2 outside (binomial probability of 3 or more: 3e-5). The
+//! mean of that distance (the NEES) must be near its expectation of 3: a
+//! RANSAC that stopped early, kept outliers or refined badly would be far
+//! above it. We also state the tolerance in metres: the 99.9% bound's largest
+//! semi-axis, printed by the test.
+
+use lodestar_geometry::refine::{refine_pose, RefineOptions};
+use lodestar_geometry::{estimate_pose, PoseOptions};
+use lodestar_synthetic::{generate_scene, noisy_prior, rng_for, Scene, SceneSpec};
+use nalgebra::Matrix3;
+
+const FRAMES: usize = 60;
+const CHI2_3_999: f64 = 16.266;
+
+/// Centre covariance of the least-squares fix at the true pose, true inliers only.
+fn cramer_rao_centre(scene: &Scene, sigma: f64) -> Matrix3<f64> {
+    let inliers: Vec<usize> = (0..scene.pixels.len())
+        .filter(|&i| scene.is_inlier[i])
+        .collect();
+    // Refinement from the truth with zero iterations gives JᵀJ at the truth;
+    // its covariance uses the residual σ², so rescale to the known σ.
+    let r = refine_pose(
+        &scene.camera,
+        &scene.pixels,
+        &scene.points,
+        &inliers,
+        &scene.truth,
+        &RefineOptions {
+            max_iterations: 0,
+            relative_tolerance: 0.0,
+        },
+    );
+    let dof = 2.0 * inliers.len() as f64 - 6.0;
+    let residual_sigma_sq = r.cost / dof;
+    r.centre_covariance().expect("well-determined") * (sigma * sigma / residual_sigma_sq)
+}
+
+fn run(outlier_ratio: f64) {
+    let spec = SceneSpec {
+        outlier_ratio,
+        ..Default::default()
+    };
+    let mut rng = rng_for(&format!("ransac_accuracy_{outlier_ratio}"));
+    let mut outside = 0;
+    let mut nees_sum = 0.0;
+    let mut worst_axis_m: f64 = 0.0;
+    let mut worst_error_m: f64 = 0.0;
+    let mut missed_inliers = 0;
+    let mut true_inliers = 0;
+    for frame in 0..FRAMES {
+        let scene = generate_scene(&spec, &mut rng);
+        let mut options = PoseOptions::default();
+        options.ransac.seed = frame as u64;
+        let fix = estimate_pose(&scene.camera, &scene.pixels, &scene.points, &options, None)
+            .unwrap_or_else(|e| panic!("frame {frame}: {e}"));
+        let cov = cramer_rao_centre(&scene, spec.pixel_noise);
+        let err = fix.pose.centre - scene.truth.centre;
+        let d2 = (err.transpose() * cov.try_inverse().unwrap() * err)[(0, 0)];
+        nees_sum += d2;
+        if d2 > CHI2_3_999 {
+            outside += 1;
+        }
+        worst_axis_m = worst_axis_m.max((cov.symmetric_eigenvalues().max() * CHI2_3_999).sqrt());
+        worst_error_m = worst_error_m.max(err.norm());
+        let n_true = scene.is_inlier.iter().filter(|&&b| b).count();
+        let found_true = fix.inliers.iter().filter(|&&i| scene.is_inlier[i]).count();
+        true_inliers += n_true;
+        missed_inliers += n_true - found_true;
+    }
+    let nees = nees_sum / FRAMES as f64;
+    println!(
+        "{:.0}% outliers: NEES {nees:.2} (expect 3), {outside}/{FRAMES} outside the 99.9% ellipsoid, \
+         largest 99.9% semi-axis {worst_axis_m:.1} m, largest error {worst_error_m:.2} m, \
+         {:.2}% of true inliers missed",
+        outlier_ratio * 100.0,
+        100.0 * missed_inliers as f64 / true_inliers as f64
+    );
+    assert!(
+        outside <= 2,
+        "{outside} frames outside the 99.9% Cramér-Rao ellipsoid"
+    );
+    // NEES over 60 frames: mean of 60 χ²₃ draws, 99.9% interval about [2.0, 4.3].
+    assert!(
+        (1.9..4.4).contains(&nees),
+        "NEES {nees:.2} is not consistent with the bound"
+    );
+    // A 3 px threshold keeps 98.9% of 1 px-noise inliers (χ²₂ at 9): allow 2%.
+    assert!(missed_inliers as f64 <= 0.02 * true_inliers as f64);
+}
+
+#[test]
+fn recovers_the_pose_at_50_percent_outliers() {
+    run(0.5);
+}
+
+#[test]
+fn recovers_the_pose_at_80_percent_outliers() {
+    run(0.8);
+}
+
+#[test]
+fn the_gate_cuts_iterations_at_least_five_fold() {
+    let spec = SceneSpec::default();
+    let mut rng = rng_for("gate_cuts_iterations");
+    let (mut plain, mut gated) = (0usize, 0usize);
+    let mut gated_fixes = 0;
+    for frame in 0..FRAMES {
+        let scene = generate_scene(&spec, &mut rng);
+        let prior = noisy_prior(&scene.truth, 15.0, 0.5f64.to_radians(), 3.0, 1.0, &mut rng);
+        let mut options = PoseOptions::default();
+        options.ransac.seed = frame as u64;
+        plain += estimate_pose(&scene.camera, &scene.pixels, &scene.points, &options, None)
+            .unwrap()
+            .iterations;
+        if let Ok(fix) = estimate_pose(
+            &scene.camera,
+            &scene.pixels,
+            &scene.points,
+            &options,
+            Some(&prior),
+        ) {
+            gated += fix.iterations;
+            gated_fixes += 1;
+            assert!(fix.pose.centre_distance_to(&scene.truth) < 10.0);
+        }
+    }
+    let plain_mean = plain as f64 / FRAMES as f64;
+    let gated_mean = gated as f64 / gated_fixes as f64;
+    println!("iterations: {plain_mean:.1} without the gate, {gated_mean:.1} with it ({gated_fixes}/{FRAMES} gated fixes)");
+    assert!(gated_mean * 5.0 <= plain_mean);
+    // A prior drawn from its own covariance is contradicted rarely (0.1% by design, plus gate losses).
+    assert!(gated_fixes >= FRAMES - 2);
+}

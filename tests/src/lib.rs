@@ -1,0 +1,31 @@
+//! Helpers for tests that start lodestar's real binaries.
+#![deny(missing_docs)]
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+/// Path of a binary built in the same profile as the running test
+/// (`target/<profile>/<name>`). Panics with a clear message when it is missing.
+pub fn binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    // target/<profile>/deps/<test> -> target/<profile>/<name>
+    let dir = exe
+        .parent()
+        .and_then(|d| d.parent())
+        .expect("target/<profile>");
+    let path = dir.join(name);
+    assert!(
+        path.exists(),
+        "{} is not built: run `cargo build --workspace` in the same profile before the tests",
+        path.display()
+    );
+    path
+}
+
+/// Runs the `lodestar` binary with `args`.
+pub fn lodestar(args: &[&str]) -> Output {
+    Command::new(binary("lodestar"))
+        .args(args)
+        .output()
+        .expect("lodestar starts")
+}
