@@ -5,7 +5,7 @@
 //! is `d = Aᵀ K⁻¹ [c; 1]`, with azimuth `phi = atan2(d_y, d_x)` and elevation
 //! `lambda = atan2(d_z, hypot(d_x, d_y))`.
 
-use nalgebra::{Matrix3, Vector2, Vector3};
+use nalgebra::{Matrix2x3, Matrix3, Vector2, Vector3};
 
 use crate::pose::CameraPose;
 
@@ -60,6 +60,21 @@ impl PinholeCamera {
     #[inline]
     pub fn project(&self, pose: &CameraPose, r: &Vector3<f64>) -> Option<Vector2<f64>> {
         self.project_camera_point(&pose.to_camera(r))
+    }
+
+    /// Jacobian `∂c/∂r'` of the pixel with respect to a camera-frame point in
+    /// front of the camera: `[[fx/z, 0, -fx x/z²], [0, fy/z, -fy y/z²]]`.
+    #[inline]
+    pub fn projection_jacobian(&self, p: &Vector3<f64>) -> Matrix2x3<f64> {
+        let inv_z = 1.0 / p.z;
+        Matrix2x3::new(
+            self.fx * inv_z,
+            0.0,
+            -self.fx * p.x * inv_z * inv_z,
+            0.0,
+            self.fy * inv_z,
+            -self.fy * p.y * inv_z * inv_z,
+        )
     }
 
     /// The ray `a = K⁻¹ [c; 1]` of a pixel in the camera frame (z component 1).

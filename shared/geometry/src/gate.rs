@@ -14,7 +14,7 @@
 //! `eᵀ S⁻¹ e <= χ²₂(p)` for the pixel residual `e`. The whole fix is then
 //! checked against the prediction: `(b* - X~)ᵀ (P~ + P_b*)⁻¹ (b* - X~) <= χ²₃(p)`.
 
-use nalgebra::{Matrix2, Matrix2x3, Matrix3, Vector2, Vector3};
+use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 
 use crate::camera::PinholeCamera;
 use crate::error::PoseError;
@@ -81,15 +81,7 @@ impl PosePrior {
         let a = &self.pose.rotation;
         let p = self.pose.to_camera(point);
         let predicted = camera.project_camera_point(&p)?;
-        let inv_z = 1.0 / p.z;
-        let jac = Matrix2x3::new(
-            camera.fx * inv_z,
-            0.0,
-            -camera.fx * p.x * inv_z * inv_z,
-            0.0,
-            camera.fy * inv_z,
-            -camera.fy * p.y * inv_z * inv_z,
-        );
+        let jac = camera.projection_jacobian(&p);
         // Covariance of r': A (P~ + P_rr) Aᵀ plus the attitude term σ² [r']× [r']×ᵀ.
         let skew = p.cross_matrix();
         let cov_r = a * (self.centre_covariance + self.landmark_covariance) * a.transpose()

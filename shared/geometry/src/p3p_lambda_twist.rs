@@ -72,28 +72,7 @@ pub fn solve(
 
     // The homogeneous conics D1 = a23 M12 - a12 M23 and D2 = a23 M13 - a13 M23
     // (eq. 5), with M12 = [[1, -b12, 0], [-b12, 1, 0], [0, 0, 0]] and so on.
-    let d1 = Matrix3::new(
-        a23,
-        -a23 * b12,
-        0.0,
-        -a23 * b12,
-        a23 - a12,
-        a12 * b23,
-        0.0,
-        a12 * b23,
-        -a12,
-    );
-    let d2 = Matrix3::new(
-        a23,
-        0.0,
-        -a23 * b13,
-        0.0,
-        -a13,
-        a13 * b23,
-        -a23 * b13,
-        a13 * b23,
-        a23 - a13,
-    );
+    let (d1, d2) = homogeneous_conics([a12, a13, a23], [b12, b13, b23]);
 
     // det(D1 + γ D2) = c3 γ³ + c2 γ² + c1 γ + c0 (eq. 7).
     let [c3, c2, c1, c0] = degeneracy_cubic(&d1, &d2);
@@ -251,6 +230,27 @@ fn solve3(m: &Matrix3<f64>, r: &Vector3<f64>) -> Option<Vector3<f64>> {
         c0.dot(&r.cross(&c2)) * inv,
         c0.dot(&c1.cross(r)) * inv,
     ))
+}
+
+/// `D1 = a23 M12 - a12 M23` and `D2 = a23 M13 - a13 M23` (eq. 5).
+#[inline]
+fn homogeneous_conics(
+    [a12, a13, a23]: [f64; 3],
+    [b12, b13, b23]: [f64; 3],
+) -> (Matrix3<f64>, Matrix3<f64>) {
+    #[rustfmt::skip]
+    let d1 = Matrix3::new(
+        a23, -a23 * b12, 0.0,
+        -a23 * b12, a23 - a12, a12 * b23,
+        0.0, a12 * b23, -a12,
+    );
+    #[rustfmt::skip]
+    let d2 = Matrix3::new(
+        a23, 0.0, -a23 * b13,
+        0.0, -a13, a13 * b23,
+        -a23 * b13, a13 * b23, a23 - a13,
+    );
+    (d1, d2)
 }
 
 /// Coefficients `[c3, c2, c1, c0]` of `det(D1 + γ D2)`, written out for the
@@ -429,29 +429,7 @@ mod tests {
     #[test]
     fn degeneracy_cubic_matches_the_general_expansion() {
         // det(A + γB) = det A + γ tr(adj(A) B) + γ² tr(A adj(B)) + γ³ det B.
-        let (a12, a13, a23, b12, b13, b23) = (2.0, 3.5, 1.7, 0.3, -0.2, 0.6);
-        let d1 = Matrix3::new(
-            a23,
-            -a23 * b12,
-            0.0,
-            -a23 * b12,
-            a23 - a12,
-            a12 * b23,
-            0.0,
-            a12 * b23,
-            -a12,
-        );
-        let d2 = Matrix3::new(
-            a23,
-            0.0,
-            -a23 * b13,
-            0.0,
-            -a13,
-            a13 * b23,
-            -a23 * b13,
-            a13 * b23,
-            a23 - a13,
-        );
+        let (d1, d2) = homogeneous_conics([2.0, 3.5, 1.7], [0.3, -0.2, 0.6]);
         let [c3, c2, c1, c0] = degeneracy_cubic(&d1, &d2);
         assert!((c0 - d1.determinant()).abs() < 1e-12);
         assert!((c1 - trace_of_product(&adjugate(&d1), &d2)).abs() < 1e-12);

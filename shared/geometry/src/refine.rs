@@ -6,7 +6,7 @@
 //! `∂r'/∂ω = -[r']×`, `∂r'/∂δb = -A`, and the pinhole projection has
 //! `∂c/∂r' = [[fx/z, 0, -fx x/z²], [0, fy/z, -fy y/z²]]`.
 
-use nalgebra::{Matrix2x3, Matrix3, Matrix6, Vector2, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix6, Vector2, Vector3, Vector6};
 
 use crate::camera::PinholeCamera;
 use crate::pose::CameraPose;
@@ -83,14 +83,7 @@ fn normal_equations(
         );
         let e = pixels[i] - predicted;
         cost += e.norm_squared();
-        let d_proj = Matrix2x3::new(
-            camera.fx * inv_z,
-            0.0,
-            -camera.fx * p.x * inv_z * inv_z,
-            0.0,
-            camera.fy * inv_z,
-            -camera.fy * p.y * inv_z * inv_z,
-        );
+        let d_proj = camera.projection_jacobian(&p);
         // ∂c/∂ω = ∂c/∂r' · (-[r']×) and ∂c/∂δb = ∂c/∂r' · (-A).
         let d_omega = d_proj * (-p.cross_matrix());
         let d_b = d_proj * (-pose.rotation);
