@@ -13,14 +13,13 @@
 //! accuracy is measured in a separate pass. The table is printed and written
 //! with the ratios to `out/bench/pose.json`.
 
-use std::cell::RefCell;
 use std::collections::BTreeMap;
 use std::hint::black_box;
-use std::rc::Rc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use criterion::Criterion;
 use lodestar_bench::opencv_peer::{self, OpenCvProblem, OpenCvRansac};
+use lodestar_bench::timing::{median, median_ns, samples, timed, write_json};
 use lodestar_geometry::{estimate_pose, CameraPose, P3pSolver, PoseOptions, PosePrior};
 use lodestar_synthetic::{generate_scene, noisy_prior, rng_for, Scene, SceneSpec};
 use nalgebra::Vector3;
@@ -33,40 +32,6 @@ const TRIPLES: usize = 4096;
 /// (the 99% point of 1 px Gaussian noise, see PoseOptions).
 const CONFIDENCE: f64 = 0.99;
 const THRESHOLD_PX: f64 = 3.0;
-
-type Samples = Rc<RefCell<BTreeMap<String, Vec<f64>>>>;
-
-/// Times `f` with criterion and records each sample's mean time per call, ns.
-fn timed(c: &mut Criterion, samples: &Samples, id: &str, mut f: impl FnMut(usize)) {
-    let store = samples.clone();
-    let mut call = 0usize;
-    c.bench_function(id, |b| {
-        b.iter_custom(|iters| {
-            let start = Instant::now();
-            for _ in 0..iters {
-                f(call);
-                call = call.wrapping_add(1);
-            }
-            let elapsed = start.elapsed();
-            store
-                .borrow_mut()
-                .entry(id.to_string())
-                .or_default()
-                .push(elapsed.as_nanos() as f64 / iters as f64);
-            elapsed
-        })
-    });
-}
-
-fn median(v: &[f64]) -> f64 {
-    let mut v = v.to_vec();
-    v.sort_by(f64::total_cmp);
-    if v.is_empty() {
-        f64::NAN
-    } else {
-        v[v.len() / 2]
-    }
-}
 
 /// A minimal problem as the solvers take it: unit bearings and world points.
 type Triple = ([Vector3<f64>; 3], [Vector3<f64>; 3]);
@@ -138,7 +103,7 @@ fn main() {
         triple_truth.push(s.truth);
     }
 
-    let samples: Samples = Rc::new(RefCell::new(BTreeMap::new()));
+    let samples = samples();
     let mut c = Criterion::default()
         .sample_size(20)
         .warm_up_time(Duration::from_millis(500))
@@ -262,8 +227,8 @@ fn main() {
         }
     }
 
+    let time_ns = |id: &str| median_ns(&samples, id);
     let samples = samples.borrow();
-    let time_ns = |id: &str| median(samples.get(id).map(Vec::as_slice).unwrap_or(&[]));
     println!(
         "\n{:<30} {:>12} {:>12} {:>12} {:>10}",
         "case", "median time", "pos err p50", "pos err max", "iter mean"
@@ -323,12 +288,6 @@ fn main() {
         "cases": cases,
         "ratios": ratios,
     });
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../out/bench");
-    std::fs::create_dir_all(&dir).expect("out/bench");
-    std::fs::write(
-        dir.join("pose.json"),
-        serde_json::to_string_pretty(&out).unwrap(),
-    )
-    .expect("write pose.json");
-    println!("wrote {}", dir.join("pose.json").display());
+    let path = write_json("pose.json", &out);
+    println!("wrote {}", path.display());
 }

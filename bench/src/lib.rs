@@ -3,3 +3,4 @@
 #![deny(missing_docs)]
 
 pub mod opencv_peer;
+pub mod timing;

@@ -3,6 +3,7 @@
 
 mod correspondences_csv;
 mod demo;
+mod montecarlo_cmd;
 mod pose_cmd;
 
 use clap::{Parser, Subcommand};
@@ -22,6 +23,8 @@ enum Command {
     /// Pose fixes along a synthetic flight over relief, with and without the
     /// prediction gate, against ground truth.
     Demo(demo::DemoArgs),
+    /// Bearing-only Monte Carlo flights: PKF against EKF and UKF, bias and ANEES.
+    Montecarlo(montecarlo_cmd::MonteCarloArgs),
 }
 
 fn main() {
@@ -29,6 +32,7 @@ fn main() {
     let result = match cli.command {
         Command::Pose(args) => pose_cmd::run(&args),
         Command::Demo(args) => demo::run(&args),
+        Command::Montecarlo(args) => montecarlo_cmd::run(&args),
     };
     if let Err(err) = result {
         eprintln!("lodestar: error: {err:#}");

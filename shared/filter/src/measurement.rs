@@ -1,0 +1,48 @@
+//! Bearings to landmarks and their noise (paper sec. 3.2, eq. 3).
+
+use nalgebra::Vector3;
+
+/// One bearing: the landmark's map position and the measured azimuth and
+/// elevation from the camera to it (DESIGN.md: `phi = atan2(d_y, d_x)`,
+/// `lambda = atan2(d_z, hypot(d_x, d_y))`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Bearing {
+    /// `(X_i, Y_i, Z_i)`: where the map says the landmark is, m.
+    pub landmark: Vector3<f64>,
+    /// Azimuth `phi`, rad.
+    pub phi: f64,
+    /// Elevation `lambda`, rad (negative below the horizon).
+    pub lambda: f64,
+}
+
+impl Bearing {
+    /// The noise-free bearing of `landmark` seen from `position`.
+    pub fn exact(position: &Vector3<f64>, landmark: &Vector3<f64>) -> Self {
+        let d = landmark - position;
+        Self {
+            landmark: *landmark,
+            phi: d.y.atan2(d.x),
+            lambda: d.z.atan2(d.x.hypot(d.y)),
+        }
+    }
+
+    /// True when the angles and the landmark are finite.
+    pub fn is_finite(&self) -> bool {
+        self.phi.is_finite()
+            && self.lambda.is_finite()
+            && self.landmark.iter().all(|v| v.is_finite())
+    }
+}
+
+/// The error model of eq. 3: the landmark's true position is its map position
+/// plus `(ε_x, ε_y, ε_z)`, and the tangents of the measured angles carry
+/// additive errors `ε_phi`, `ε_lambda` (Remark 1: a camera measures tangents).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BearingNoise {
+    /// `(σ_x, σ_y, σ_z)`: standard deviation of the landmark position error, m.
+    pub landmark_sigma: Vector3<f64>,
+    /// `σ_phi`: standard deviation of the error of `tan phi`.
+    pub tan_phi_sigma: f64,
+    /// `σ_lambda`: standard deviation of the error of `tan lambda`.
+    pub tan_lambda_sigma: f64,
+}
