@@ -357,9 +357,13 @@ fn simulate_run(
         }
     }
 
-    // Bias samples: the error at the last tick of each observation period.
-    let period_ends: Vec<usize> = (0..ticks)
-        .filter(|&k| observed[k] && (k + 1 == ticks || !observed[k + 1]))
+    // Bias samples: the error at the end of each observation period. The
+    // period's end is fixed by the reference (1 s before it leaves the area),
+    // not by the true path: the true path's exit depends on the estimate
+    // through the controller, and sampling there would select on the error.
+    let period_ends: Vec<usize> = period_end_ticks(s, reference)
+        .into_iter()
+        .filter(|&k| k < ticks && observed[k])
         .collect();
     if !period_ends.is_empty() {
         for (mean, errs) in out.period_end_mean.iter_mut().zip(&errors) {
@@ -373,6 +377,19 @@ fn simulate_run(
         out.dump = Some(texts);
     }
     out
+}
+
+/// Ticks that end the observation periods: 1 s before the reference leaves an area.
+pub fn period_end_ticks(s: &Scenario, reference: &[ReferencePoint]) -> Vec<usize> {
+    let inside: Vec<bool> = reference
+        .iter()
+        .map(|r| s.areas.iter().any(|a| a.contains(&r.position)))
+        .collect();
+    let margin = (1.0 / s.dt).round() as usize;
+    (0..inside.len().saturating_sub(1))
+        .filter(|&k| inside[k] && !inside[k + 1] && k >= margin)
+        .map(|k| k - margin)
+        .collect()
 }
 
 /// Runs the Monte Carlo and, with `dump`, writes its files.
