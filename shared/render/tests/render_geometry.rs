@@ -1,0 +1,137 @@
+//! Renderer geometry: a world point is rendered at the pixel it projects to,
+//! and points hidden behind terrain are not visible.
+
+use lodestar_geometry::{CameraPose, PinholeCamera};
+use lodestar_render::FrameRenderer;
+use lodestar_world::{GeoTransform, Raster, World, WorldManifest};
+use nalgebra::{Rotation3, Vector2, Vector3};
+
+/// A world from functions of local `(x, y)` over `[-half, half]²` at `pixel` m.
+fn world(half: f64, pixel: f64, height: impl Fn(f64, f64) -> f64, camera: impl Fn(f64, f64) -> u8) -> World {
+    let n = (2.0 * half / pixel) as usize;
+    let geo = GeoTransform {
+        origin_e: -half,
+        origin_n: half,
+        pixel,
+    };
+    let centre = |c: usize, r: usize| (-half + (c as f64 + 0.5) * pixel, half - (r as f64 + 0.5) * pixel);
+    let mut dem = Vec::with_capacity(n * n);
+    let mut cam = Vec::with_capacity(n * n);
+    for r in 0..n {
+        for c in 0..n {
+            let (x, y) = centre(c, r);
+            dem.push(height(x, y) as f32);
+            cam.push(camera(x, y));
+        }
+    }
+    let raster = |data| Raster {
+        width: n,
+        height: n,
+        data,
+        geo,
+        crs_wkt: "LOCAL_CS[\"test\"]".into(),
+    };
+    World {
+        manifest: WorldManifest {
+            version: 1,
+            local_origin: [0.0, 0.0],
+            dem: String::new(),
+            template: String::new(),
+            camera: String::new(),
+            seed: None,
+            description: "test".into(),
+        },
+        dem: Raster {
+            width: n,
+            height: n,
+            data: dem,
+            geo,
+            crs_wkt: "LOCAL_CS[\"test\"]".into(),
+        },
+        template: raster(cam.clone()),
+        camera: raster(cam),
+    }
+}
+
+fn camera() -> PinholeCamera {
+    PinholeCamera::new(554.0, 554.0, 320.0, 240.0)
+}
+
+#[test]
+fn a_world_point_is_rendered_where_it_projects() {
+    // Rolling terrain with a bright 6 m square centred on each of several points.
+    let relief = |x: f64, y: f64| 150.0 + 60.0 * (x / 170.0).sin() * (y / 230.0).cos();
+    let spots = [(-180.0, 120.0), (37.0, -41.0), (211.0, 95.0), (-90.0, -160.0), (150.0, -130.0)];
+    let w = world(
+        1000.0,
+        2.0,
+        relief,
+        |x, y| if spots.iter().any(|&(sx, sy)| (x - sx).abs() < 3.0 && (y - sy).abs() < 3.0) { 250 } else { 20 },
+    );
+    let r = FrameRenderer::new(&w, camera(), 640, 480);
+    let nadir = CameraPose::looking_down(Vector3::new(10.0, -5.0, 1000.0), 0.4);
+    let pose = CameraPose::new(Rotation3::new(Vector3::new(0.05, -0.08, 0.0)).into_inner() * nadir.rotation, nadir.centre);
+    let mut frame = vec![0u8; 640 * 480];
+    let stats = r.render(&pose, &mut frame).unwrap();
+    assert_eq!(stats.misses, 0);
+    for (sx, sy) in spots {
+        let p = Vector3::new(sx, sy, relief(sx, sy));
+        let c = camera().project(&pose, &p).unwrap();
+        // Brightness centroid above the background, in a window around c.
+        let (mut m, mut mx, mut my) = (0.0, 0.0, 0.0);
+        for row in (c.y as i64 - 8).max(0)..(c.y as i64 + 9).min(480) {
+            for col in (c.x as i64 - 8).max(0)..(c.x as i64 + 9).min(640) {
+                let v = frame[row as usize * 640 + col as usize] as f64 - 20.0;
+                if v > 0.0 {
+                    m += v;
+                    mx += v * col as f64;
+                    my += v * row as f64;
+                }
+            }
+        }
+        assert!(m > 0.0, "spot at ({sx}, {sy}) not rendered");
+        let centroid = Vector2::new(mx / m, my / m);
+        let err = (centroid - c).norm();
+        assert!(err < 0.5, "spot ({sx}, {sy}) projects to {c:?} but renders at {centroid:?}: {err:.2} px");
+        // The ray through that pixel meets the terrain at the point itself.
+        let hit = r.cast(&pose, &c).0.unwrap();
+        assert!((hit - p).norm() < 0.05, "cast hit {hit:?}, point {p:?}");
+    }
+}
+
+#[test]
+fn points_behind_a_ridge_are_hidden() {
+    // Flat ground at 0 with a 300 m wall at 100 < x < 130 (texture 200, ground 50).
+    let wall = |x: f64, _y: f64| if (100.0..130.0).contains(&x) { 300.0 } else { 0.0 };
+    let w = world(600.0, 2.0, wall, |x, _| if (100.0..130.0).contains(&x) { 200 } else { 50 });
+    let r = FrameRenderer::new(&w, camera(), 640, 480);
+    // Camera 500 m up over x = -150, looking obliquely at (75, 0, 0).
+    let centre = Vector3::new(-150.0, 0.0, 500.0);
+    let z_c = (Vector3::new(75.0, 0.0, 0.0) - centre).normalize();
+    let x_c = Vector3::y().cross(&z_c).normalize();
+    let y_c = z_c.cross(&x_c);
+    let pose = CameraPose::new(nalgebra::Matrix3::from_rows(&[x_c.transpose(), y_c.transpose(), z_c.transpose()]), centre);
+    let hidden = Vector3::new(200.0, 0.0, 0.0);
+    let seen = Vector3::new(20.0, 0.0, 0.0);
+    assert!(camera().project(&pose, &hidden).is_some_and(|c| c.x > 0.0 && c.x < 639.0 && c.y > 0.0 && c.y < 479.0));
+    assert!(!r.is_visible(&pose, &hidden, 1.0), "the point behind the wall must be occluded");
+    assert!(r.is_visible(&pose, &seen, 1.0));
+    let mut frame = vec![0u8; 640 * 480];
+    r.render(&pose, &mut frame).unwrap();
+    let c = camera().project(&pose, &hidden).unwrap();
+    // The ray meets the wall's face, where the orthophoto blends wall (200)
+    // into ground (50): anything but the ground's 50 behind it.
+    let v = frame[c.y.round() as usize * 640 + c.x.round() as usize];
+    assert!(v > 100, "the wall is drawn where the hidden point would be, got {v}");
+    let c = camera().project(&pose, &seen).unwrap();
+    assert_eq!(frame[c.y.round() as usize * 640 + c.x.round() as usize], 50);
+}
+
+#[test]
+fn a_wrong_buffer_size_is_an_error() {
+    let w = world(100.0, 2.0, |_, _| 0.0, |_, _| 0);
+    let r = FrameRenderer::new(&w, camera(), 64, 48);
+    let pose = CameraPose::looking_down(Vector3::new(0.0, 0.0, 50.0), 0.0);
+    assert!(r.render(&pose, &mut vec![0u8; 64 * 47]).is_err());
+    assert!(r.render(&pose, &mut vec![0u8; 64 * 48]).is_ok());
+}

@@ -1,0 +1,203 @@
+//! A world on disk: `world.json` and three GeoTIFFs.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::io::{read_geotiff, same_crs, write_geotiff, RasterFileError};
+use crate::raster::Raster;
+
+/// `world.json`: which rasters make the world and where its local frame is.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct WorldManifest {
+    /// Format version (1).
+    pub version: u32,
+    /// Easting and northing of the local frame's origin in the rasters' CRS.
+    pub local_origin: [f64; 2],
+    /// Height model (heights in metres), relative to this file.
+    pub dem: String,
+    /// Template orthophoto (the map side).
+    pub template: String,
+    /// Camera-side orthophoto.
+    pub camera: String,
+    /// The generator's seed, for a generated world.
+    #[serde(default)]
+    pub seed: Option<u64>,
+    /// What this world is.
+    #[serde(default)]
+    pub description: String,
+}
+
+/// Why a world could not be loaded or saved.
+#[derive(Debug, thiserror::Error)]
+pub enum WorldError {
+    /// `world.json` is missing or malformed.
+    #[error("world manifest {path}: {reason}")]
+    Manifest {
+        /// The manifest path.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// One of the rasters.
+    #[error(transparent)]
+    Raster(#[from] RasterFileError),
+    /// Two rasters use different CRSs.
+    #[error("{a} and {b} use different coordinate reference systems")]
+    CrsMismatch {
+        /// One raster.
+        a: PathBuf,
+        /// The other.
+        b: PathBuf,
+    },
+    /// The rasters do not cover the same ground.
+    #[error("extents do not match: {reason}")]
+    ExtentMismatch {
+        /// Which and how.
+        reason: String,
+    },
+}
+
+/// A loaded world.
+#[derive(Clone, Debug)]
+pub struct World {
+    /// Its manifest.
+    pub manifest: WorldManifest,
+    /// Heights, m.
+    pub dem: Raster<f32>,
+    /// The map-side orthophoto, 8-bit gray.
+    pub template: Raster<u8>,
+    /// The camera-side orthophoto, 8-bit gray.
+    pub camera: Raster<u8>,
+}
+
+impl World {
+    /// Local `(x, y)` of CRS `(e, n)`.
+    #[inline]
+    pub fn to_local(&self, e: f64, n: f64) -> (f64, f64) {
+        (e - self.manifest.local_origin[0], n - self.manifest.local_origin[1])
+    }
+
+    /// CRS `(e, n)` of local `(x, y)`.
+    #[inline]
+    pub fn to_crs(&self, x: f64, y: f64) -> (f64, f64) {
+        (x + self.manifest.local_origin[0], y + self.manifest.local_origin[1])
+    }
+
+    /// Terrain height at local `(x, y)`, bilinear; `None` off the model.
+    #[inline]
+    pub fn height(&self, x: f64, y: f64) -> Option<f64> {
+        let (e, n) = self.to_crs(x, y);
+        self.dem.sample(e, n)
+    }
+
+    /// Camera-side orthophoto at local `(x, y)`, bilinear.
+    #[inline]
+    pub fn camera_value(&self, x: f64, y: f64) -> Option<f64> {
+        let (e, n) = self.to_crs(x, y);
+        self.camera.sample(e, n)
+    }
+
+    /// Template orthophoto at local `(x, y)`, bilinear.
+    #[inline]
+    pub fn template_value(&self, x: f64, y: f64) -> Option<f64> {
+        let (e, n) = self.to_crs(x, y);
+        self.template.sample(e, n)
+    }
+
+    /// Local extent where all three rasters are defined: `(x0, y0, x1, y1)`.
+    pub fn local_extent(&self) -> (f64, f64, f64, f64) {
+        let (a, b) = (self.dem.centre_extent(), self.camera.centre_extent());
+        let t = self.template.centre_extent();
+        let (e0, n0) = (a.0.max(b.0).max(t.0), a.1.max(b.1).max(t.1));
+        let (e1, n1) = (a.2.min(b.2).min(t.2), a.3.min(b.3).min(t.3));
+        let (x0, y0) = self.to_local(e0, n0);
+        let (x1, y1) = self.to_local(e1, n1);
+        (x0, y0, x1, y1)
+    }
+
+    /// Lowest and highest terrain height, m.
+    pub fn height_range(&self) -> (f64, f64) {
+        self.dem
+            .data
+            .iter()
+            .filter(|v| v.is_finite())
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v as f64), hi.max(v as f64)))
+    }
+
+    /// Loads `dir/world.json` and its rasters, checking that they agree.
+    pub fn load(dir: &Path) -> Result<Self, WorldError> {
+        let path = dir.join("world.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| WorldError::Manifest {
+            path: path.clone(),
+            reason: e.to_string(),
+        })?;
+        let manifest: WorldManifest = serde_json::from_str(&text).map_err(|e| WorldError::Manifest {
+            path: path.clone(),
+            reason: e.to_string(),
+        })?;
+        if manifest.version != 1 {
+            return Err(WorldError::Manifest {
+                path,
+                reason: format!("version {} is not supported (expected 1)", manifest.version),
+            });
+        }
+        let (dem_path, template_path, camera_path) =
+            (dir.join(&manifest.dem), dir.join(&manifest.template), dir.join(&manifest.camera));
+        let dem = read_geotiff::<f32>(&dem_path)?;
+        let template = read_geotiff::<u8>(&template_path)?;
+        let camera = read_geotiff::<u8>(&camera_path)?;
+        for (p, r) in [(&template_path, &template.crs_wkt), (&camera_path, &camera.crs_wkt)] {
+            if !same_crs(&dem.crs_wkt, r) {
+                return Err(WorldError::CrsMismatch {
+                    a: dem_path.clone(),
+                    b: p.clone(),
+                });
+            }
+        }
+        let world = Self {
+            manifest,
+            dem,
+            template,
+            camera,
+        };
+        world.check_extents()?;
+        Ok(world)
+    }
+
+    fn check_extents(&self) -> Result<(), WorldError> {
+        let (t, c, d) = (self.template.centre_extent(), self.camera.centre_extent(), self.dem.centre_extent());
+        let tol = self.template.geo.pixel.max(self.camera.geo.pixel);
+        let same = (t.0 - c.0).abs() <= tol && (t.1 - c.1).abs() <= tol && (t.2 - c.2).abs() <= tol && (t.3 - c.3).abs() <= tol;
+        if !same {
+            return Err(WorldError::ExtentMismatch {
+                reason: format!("template covers {t:?} but camera-side orthophoto covers {c:?} (CRS units)"),
+            });
+        }
+        let dem_tol = self.dem.geo.pixel;
+        let covers = d.0 <= t.0 + dem_tol && d.1 <= t.1 + dem_tol && d.2 >= t.2 - dem_tol && d.3 >= t.3 - dem_tol;
+        if !covers {
+            return Err(WorldError::ExtentMismatch {
+                reason: format!("height model covers {d:?}, not the orthophotos' {t:?} (CRS units)"),
+            });
+        }
+        Ok(())
+    }
+
+    /// Writes the rasters and `world.json` into `dir`.
+    pub fn save(&self, dir: &Path) -> Result<(), WorldError> {
+        std::fs::create_dir_all(dir).map_err(|e| WorldError::Manifest {
+            path: dir.into(),
+            reason: e.to_string(),
+        })?;
+        write_geotiff(&dir.join(&self.manifest.dem), &self.dem)?;
+        write_geotiff(&dir.join(&self.manifest.template), &self.template)?;
+        write_geotiff(&dir.join(&self.manifest.camera), &self.camera)?;
+        let path = dir.join("world.json");
+        let text = serde_json::to_string_pretty(&self.manifest).expect("manifest serialises");
+        std::fs::write(&path, text).map_err(|e| WorldError::Manifest {
+            path,
+            reason: e.to_string(),
+        })
+    }
+}
