@@ -5,8 +5,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 # System packages: OpenCV 4.6 and clang/libclang for the opencv crate's bindings,
-# DejaVu Sans for the text of the PNG plots.
-packages=(build-essential pkg-config clang libclang-dev libopencv-dev fonts-dejavu-core)
+# GDAL for GeoTIFF rasters, DejaVu Sans for the text of the PNG plots.
+packages=(build-essential pkg-config clang libclang-dev libopencv-dev libgdal-dev fonts-dejavu-core)
 missing=()
 for p in "${packages[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -5,6 +5,7 @@ mod correspondences_csv;
 mod demo;
 mod montecarlo_cmd;
 mod pose_cmd;
+mod world_cmd;
 
 use clap::{Parser, Subcommand};
 
@@ -25,6 +26,8 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Bearing-only Monte Carlo flights: PKF against EKF and UKF, bias and ANEES.
     Montecarlo(montecarlo_cmd::MonteCarloArgs),
+    /// The world: generate the default one, or preview one.
+    World(world_cmd::WorldArgs),
 }
 
 fn main() {
@@ -33,6 +36,7 @@ fn main() {
         Command::Pose(args) => pose_cmd::run(&args),
         Command::Demo(args) => demo::run(&args),
         Command::Montecarlo(args) => montecarlo_cmd::run(&args),
+        Command::World(args) => world_cmd::run(&args),
     };
     if let Err(err) = result {
         eprintln!("lodestar: error: {err:#}");

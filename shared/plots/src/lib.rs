@@ -200,16 +200,19 @@ pub fn write_png(
 
 /// Writes an 8-bit gray image (`width * height` bytes, row-major) as PNG.
 pub fn write_gray_png(path: &Path, width: u32, height: u32, data: &[u8]) -> Result<(), PlotError> {
-    image::save_buffer(path, data, width, height, image::ColorType::L8).map_err(|e| PlotError::Draw {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
+    image::save_buffer(path, data, width, height, image::ColorType::L8).map_err(|e| {
+        PlotError::Draw {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        }
     })
 }
 
 /// Gray images of equal height placed left to right with a white gap of `gap` px.
 pub fn side_by_side(images: &[(u32, u32, &[u8])], gap: u32) -> (u32, u32, Vec<u8>) {
     let height = images.iter().map(|i| i.1).max().unwrap_or(0);
-    let width = images.iter().map(|i| i.0).sum::<u32>() + gap * images.len().saturating_sub(1) as u32;
+    let width =
+        images.iter().map(|i| i.0).sum::<u32>() + gap * images.len().saturating_sub(1) as u32;
     let mut out = vec![255u8; (width * height) as usize];
     let mut x0 = 0;
     for &(w, h, data) in images {

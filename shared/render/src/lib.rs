@@ -145,18 +145,29 @@ impl<'w> FrameRenderer<'w> {
         let pixel = dem.geo.pixel;
         let (oe, on) = self.world.to_crs(origin.x, origin.y);
         // Ray in post coordinates: post (c, r) sits at (c, r).
-        let (u0, v0) = ((oe - dem.geo.origin_e) / pixel - 0.5, (dem.geo.origin_n - on) / pixel - 0.5);
+        let (u0, v0) = (
+            (oe - dem.geo.origin_e) / pixel - 0.5,
+            (dem.geo.origin_n - on) / pixel - 0.5,
+        );
         let (du, dv) = (d.x / pixel, -d.y / pixel);
         let horizontal = d.x.hypot(d.y);
-        let mut t = if origin.z > self.top { (origin.z - self.top) / -d.z } else { 0.0 };
+        let mut t = if origin.z > self.top {
+            (origin.z - self.top) / -d.z
+        } else {
+            0.0
+        };
         let eps = 1e-6 * pixel;
         for step in 1..=MAX_STEPS {
             let (u, v) = (u0 + t * du, v0 + t * dv);
-            if !(u >= 0.0 && v >= 0.0) || u >= (dem.width - 1) as f64 || v >= (dem.height - 1) as f64 {
+            if !(u >= 0.0 && v >= 0.0)
+                || u >= (dem.width - 1) as f64
+                || v >= (dem.height - 1) as f64
+            {
                 return (None, step);
             }
             let (bx, by) = ((u as usize) / BLOCK, (v as usize) / BLOCK);
-            let block = self.blocks[by.min(self.blocks_y - 1) * self.blocks_x + bx.min(self.blocks_x - 1)];
+            let block =
+                self.blocks[by.min(self.blocks_y - 1) * self.blocks_x + bx.min(self.blocks_x - 1)];
             // Where the ray leaves this block.
             let exit = |pos: f64, dir: f64, b: usize| -> f64 {
                 if dir > 0.0 {
@@ -186,7 +197,11 @@ impl<'w> FrameRenderer<'w> {
                 return (Some(p), step);
             }
             let rate = (-d.z).max(0.0) + block.slope * horizontal;
-            let safe = if rate > 0.0 { gap / rate } else { f64::INFINITY };
+            let safe = if rate > 0.0 {
+                gap / rate
+            } else {
+                f64::INFINITY
+            };
             t = (t + safe).min(t_exit + eps);
             if !t.is_finite() {
                 return (None, step);
@@ -202,7 +217,8 @@ impl<'w> FrameRenderer<'w> {
         let Some(c) = self.camera.project(pose, r) else {
             return false;
         };
-        if c.x < 0.0 || c.y < 0.0 || c.x > (self.width - 1) as f64 || c.y > (self.height - 1) as f64 {
+        if c.x < 0.0 || c.y < 0.0 || c.x > (self.width - 1) as f64 || c.y > (self.height - 1) as f64
+        {
             return false;
         }
         match self.cast(pose, &c).0 {
@@ -228,7 +244,10 @@ impl<'w> FrameRenderer<'w> {
         let at = pose.rotation.transpose();
         for (row, line) in out.chunks_exact_mut(self.width).enumerate() {
             for (col, px) in line.iter_mut().enumerate() {
-                let ray = at * self.camera.back_project(&Vector2::new(col as f64, row as f64));
+                let ray = at
+                    * self
+                        .camera
+                        .back_project(&Vector2::new(col as f64, row as f64));
                 let (hit, steps) = self.cast_ray(&pose.centre, &ray.normalize());
                 stats.steps += steps;
                 *px = match hit.and_then(|p| self.world.camera_value(p.x, p.y)) {

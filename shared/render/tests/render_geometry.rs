@@ -7,14 +7,24 @@ use lodestar_world::{GeoTransform, Raster, World, WorldManifest};
 use nalgebra::{Rotation3, Vector2, Vector3};
 
 /// A world from functions of local `(x, y)` over `[-half, half]²` at `pixel` m.
-fn world(half: f64, pixel: f64, height: impl Fn(f64, f64) -> f64, camera: impl Fn(f64, f64) -> u8) -> World {
+fn world(
+    half: f64,
+    pixel: f64,
+    height: impl Fn(f64, f64) -> f64,
+    camera: impl Fn(f64, f64) -> u8,
+) -> World {
     let n = (2.0 * half / pixel) as usize;
     let geo = GeoTransform {
         origin_e: -half,
         origin_n: half,
         pixel,
     };
-    let centre = |c: usize, r: usize| (-half + (c as f64 + 0.5) * pixel, half - (r as f64 + 0.5) * pixel);
+    let centre = |c: usize, r: usize| {
+        (
+            -half + (c as f64 + 0.5) * pixel,
+            half - (r as f64 + 0.5) * pixel,
+        )
+    };
     let mut dem = Vec::with_capacity(n * n);
     let mut cam = Vec::with_capacity(n * n);
     for r in 0..n {
@@ -61,16 +71,29 @@ fn camera() -> PinholeCamera {
 fn a_world_point_is_rendered_where_it_projects() {
     // Rolling terrain with a bright 6 m square centred on each of several points.
     let relief = |x: f64, y: f64| 150.0 + 60.0 * (x / 170.0).sin() * (y / 230.0).cos();
-    let spots = [(-180.0, 120.0), (37.0, -41.0), (211.0, 95.0), (-90.0, -160.0), (150.0, -130.0)];
-    let w = world(
-        1000.0,
-        2.0,
-        relief,
-        |x, y| if spots.iter().any(|&(sx, sy)| (x - sx).abs() < 3.0 && (y - sy).abs() < 3.0) { 250 } else { 20 },
-    );
+    let spots = [
+        (-180.0, 120.0),
+        (37.0, -41.0),
+        (211.0, 95.0),
+        (-90.0, -160.0),
+        (150.0, -130.0),
+    ];
+    let w = world(1000.0, 2.0, relief, |x, y| {
+        if spots
+            .iter()
+            .any(|&(sx, sy)| (x - sx).abs() < 3.0 && (y - sy).abs() < 3.0)
+        {
+            250
+        } else {
+            20
+        }
+    });
     let r = FrameRenderer::new(&w, camera(), 640, 480);
     let nadir = CameraPose::looking_down(Vector3::new(10.0, -5.0, 1000.0), 0.4);
-    let pose = CameraPose::new(Rotation3::new(Vector3::new(0.05, -0.08, 0.0)).into_inner() * nadir.rotation, nadir.centre);
+    let pose = CameraPose::new(
+        Rotation3::new(Vector3::new(0.05, -0.08, 0.0)).into_inner() * nadir.rotation,
+        nadir.centre,
+    );
     let mut frame = vec![0u8; 640 * 480];
     let stats = r.render(&pose, &mut frame).unwrap();
     assert_eq!(stats.misses, 0);
@@ -92,7 +115,10 @@ fn a_world_point_is_rendered_where_it_projects() {
         assert!(m > 0.0, "spot at ({sx}, {sy}) not rendered");
         let centroid = Vector2::new(mx / m, my / m);
         let err = (centroid - c).norm();
-        assert!(err < 0.5, "spot ({sx}, {sy}) projects to {c:?} but renders at {centroid:?}: {err:.2} px");
+        assert!(
+            err < 0.5,
+            "spot ({sx}, {sy}) projects to {c:?} but renders at {centroid:?}: {err:.2} px"
+        );
         // The ray through that pixel meets the terrain at the point itself.
         let hit = r.cast(&pose, &c).0.unwrap();
         assert!((hit - p).norm() < 0.05, "cast hit {hit:?}, point {p:?}");
@@ -102,19 +128,39 @@ fn a_world_point_is_rendered_where_it_projects() {
 #[test]
 fn points_behind_a_ridge_are_hidden() {
     // Flat ground at 0 with a 300 m wall at 100 < x < 130 (texture 200, ground 50).
-    let wall = |x: f64, _y: f64| if (100.0..130.0).contains(&x) { 300.0 } else { 0.0 };
-    let w = world(600.0, 2.0, wall, |x, _| if (100.0..130.0).contains(&x) { 200 } else { 50 });
+    let wall = |x: f64, _y: f64| {
+        if (100.0..130.0).contains(&x) {
+            300.0
+        } else {
+            0.0
+        }
+    };
+    let w = world(600.0, 2.0, wall, |x, _| {
+        if (100.0..130.0).contains(&x) {
+            200
+        } else {
+            50
+        }
+    });
     let r = FrameRenderer::new(&w, camera(), 640, 480);
     // Camera 500 m up over x = -150, looking obliquely at (75, 0, 0).
     let centre = Vector3::new(-150.0, 0.0, 500.0);
     let z_c = (Vector3::new(75.0, 0.0, 0.0) - centre).normalize();
     let x_c = Vector3::y().cross(&z_c).normalize();
     let y_c = z_c.cross(&x_c);
-    let pose = CameraPose::new(nalgebra::Matrix3::from_rows(&[x_c.transpose(), y_c.transpose(), z_c.transpose()]), centre);
+    let pose = CameraPose::new(
+        nalgebra::Matrix3::from_rows(&[x_c.transpose(), y_c.transpose(), z_c.transpose()]),
+        centre,
+    );
     let hidden = Vector3::new(200.0, 0.0, 0.0);
     let seen = Vector3::new(20.0, 0.0, 0.0);
-    assert!(camera().project(&pose, &hidden).is_some_and(|c| c.x > 0.0 && c.x < 639.0 && c.y > 0.0 && c.y < 479.0));
-    assert!(!r.is_visible(&pose, &hidden, 1.0), "the point behind the wall must be occluded");
+    assert!(camera()
+        .project(&pose, &hidden)
+        .is_some_and(|c| c.x > 0.0 && c.x < 639.0 && c.y > 0.0 && c.y < 479.0));
+    assert!(
+        !r.is_visible(&pose, &hidden, 1.0),
+        "the point behind the wall must be occluded"
+    );
     assert!(r.is_visible(&pose, &seen, 1.0));
     let mut frame = vec![0u8; 640 * 480];
     r.render(&pose, &mut frame).unwrap();
@@ -122,7 +168,10 @@ fn points_behind_a_ridge_are_hidden() {
     // The ray meets the wall's face, where the orthophoto blends wall (200)
     // into ground (50): anything but the ground's 50 behind it.
     let v = frame[c.y.round() as usize * 640 + c.x.round() as usize];
-    assert!(v > 100, "the wall is drawn where the hidden point would be, got {v}");
+    assert!(
+        v > 100,
+        "the wall is drawn where the hidden point would be, got {v}"
+    );
     let c = camera().project(&pose, &seen).unwrap();
     assert_eq!(frame[c.y.round() as usize * 640 + c.x.round() as usize], 50);
 }

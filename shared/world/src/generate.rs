@@ -82,6 +82,13 @@ impl Seeds {
     }
 }
 
+/// The continuous terrain the height model samples, at local `(x, y)`, m:
+/// the ground truth that tests compare interpolated heights against.
+pub fn terrain_height(spec: &WorldSpec, x: f64, y: f64) -> f64 {
+    let seeds = Seeds::new(spec.seed);
+    raw_height(x, y, spec.relief, &seeds).max(water_level(spec.relief))
+}
+
 /// Terrain height before lakes are flattened, m.
 fn raw_height(x: f64, y: f64, relief: f64, seeds: &Seeds) -> f64 {
     let hills = fbm(x / 5000.0, y / 5000.0, seeds.hills, 5);
@@ -140,7 +147,9 @@ fn albedo(x: f64, y: f64, h_raw: f64, relief: f64, seeds: &Seeds) -> (f64, f64) 
         0.3 + 0.4 * crop(5) + rows(std::f64::consts::PI * crop(6), 6.0 + 8.0 * crop(7)) + fine
     } else {
         // Same crop, another season.
-        base * (0.85 + 0.3 * crop(8)) + rows(std::f64::consts::PI * crop(2), 6.0 + 8.0 * crop(3)) + fine
+        base * (0.85 + 0.3 * crop(8))
+            + rows(std::f64::consts::PI * crop(2), 6.0 + 8.0 * crop(3))
+            + fine
     };
     (template, camera)
 }
@@ -150,7 +159,11 @@ fn albedo(x: f64, y: f64, h_raw: f64, relief: f64, seeds: &Seeds) -> (f64, f64) 
 fn hillshade(dzdx: f64, dzdy: f64, azimuth: f64, elevation: f64) -> f64 {
     let normal = [-dzdx, -dzdy, 1.0];
     let len = (normal[0] * normal[0] + normal[1] * normal[1] + 1.0).sqrt();
-    let sun = [azimuth.sin() * elevation.cos(), azimuth.cos() * elevation.cos(), elevation.sin()];
+    let sun = [
+        azimuth.sin() * elevation.cos(),
+        azimuth.cos() * elevation.cos(),
+        elevation.sin(),
+    ];
     let cos = (normal[0] * sun[0] + normal[1] * sun[1] + normal[2] * sun[2]) / len;
     let ambient = 0.35;
     (ambient + (1.0 - ambient) * cos.max(0.0)) / (ambient + (1.0 - ambient) * elevation.sin())
@@ -178,7 +191,10 @@ fn rows_parallel<T: Send>(data: &mut [T], width: usize, f: impl Fn(usize, &mut [
 pub fn generate_world(spec: &WorldSpec, progress: &dyn Fn(usize, usize)) -> Result<World, String> {
     let (x0, y0, x1, y1) = spec.extent;
     if !(spec.pixel > 0.0 && x1 > x0 && y1 > y0) {
-        return Err(format!("invalid world extent {:?} or pixel size {}", spec.extent, spec.pixel));
+        return Err(format!(
+            "invalid world extent {:?} or pixel size {}",
+            spec.extent, spec.pixel
+        ));
     }
     let width = ((x1 - x0) / spec.pixel).round() as usize;
     let height = ((y1 - y0) / spec.pixel).round() as usize;
@@ -205,13 +221,18 @@ pub fn generate_world(spec: &WorldSpec, progress: &dyn Fn(usize, usize)) -> Resu
     progress(1, total);
 
     // 2. Both orthophotos: land cover albedo times each sun's hillshade.
-    let (sun_t, sun_c) = ((135f64.to_radians(), 45f64.to_radians()), (225f64.to_radians(), 30f64.to_radians()));
+    let (sun_t, sun_c) = (
+        (135f64.to_radians(), 45f64.to_radians()),
+        (225f64.to_radians(), 30f64.to_radians()),
+    );
     let mut shaded = vec![(0f32, 0f32); width * height];
     let dem_ref = &dem;
     rows_parallel(&mut shaded, width, |r, row| {
         for (c, v) in row.iter_mut().enumerate() {
             let (x, y) = local(c, r);
-            let at = |cc: usize, rr: usize| dem_ref[rr.min(height - 1) * width + cc.min(width - 1)] as f64;
+            let at = |cc: usize, rr: usize| {
+                dem_ref[rr.min(height - 1) * width + cc.min(width - 1)] as f64
+            };
             let dzdx = (at(c + 1, r) - at(c.saturating_sub(1), r)) / (2.0 * p);
             let dzdy = (at(c, r.saturating_sub(1)) - at(c, r + 1)) / (2.0 * p);
             let (at_t, at_c) = albedo(x, y, raw_height(x, y, relief, &seeds), relief, &seeds);
@@ -224,7 +245,10 @@ pub fn generate_world(spec: &WorldSpec, progress: &dyn Fn(usize, usize)) -> Resu
 
     // 3. Camera side: sensor response and clouds with their shadows.
     let to_u8 = |v: f64| (v * 255.0).round().clamp(0.0, 255.0) as u8;
-    let template: Vec<u8> = shaded.iter().map(|&(t, _)| to_u8(t as f64 * 0.95)).collect();
+    let template: Vec<u8> = shaded
+        .iter()
+        .map(|&(t, _)| to_u8(t as f64 * 0.95))
+        .collect();
     let mut camera_f = vec![0f32; width * height];
     let shaded_ref = &shaded;
     rows_parallel(&mut camera_f, width, |r, row| {
@@ -240,14 +264,18 @@ pub fn generate_world(spec: &WorldSpec, progress: &dyn Fn(usize, usize)) -> Resu
             let shadow = cloud_at(x + 260.0, y + 260.0);
             let cover = cloud_at(x, y);
             let lit = sensor * (1.0 - 0.45 * shadow);
-            *v = (lit * (1.0 - cover) + (0.9 + 0.05 * fbm(x / 40.0, y / 40.0, seeds.clouds, 2)) * cover) as f32;
+            *v = (lit * (1.0 - cover)
+                + (0.9 + 0.05 * fbm(x / 40.0, y / 40.0, seeds.clouds, 2)) * cover)
+                as f32;
         }
     });
     progress(3, total);
 
     // 4. Blur (separable Gaussian, sigma 0.8 px) and sensor noise.
     let kernel = {
-        let k: Vec<f64> = (-2..=2).map(|i: i32| (-(i * i) as f64 / (2.0 * 0.64)).exp()).collect();
+        let k: Vec<f64> = (-2..=2)
+            .map(|i: i32| (-(i * i) as f64 / (2.0 * 0.64)).exp())
+            .collect();
         let s: f64 = k.iter().sum();
         k.into_iter().map(|v| v / s).collect::<Vec<_>>()
     };
@@ -273,7 +301,9 @@ pub fn generate_world(spec: &WorldSpec, progress: &dyn Fn(usize, usize)) -> Resu
                 acc += w * hor_ref[rr * width + c] as f64;
             }
             // Two uniform draws summed: roughly Gaussian, sigma about 3 DN.
-            let n = hash01(c as i64, r as i64, seeds.noise) + hash01(r as i64, c as i64, seeds.noise) - 1.0;
+            let n = hash01(c as i64, r as i64, seeds.noise)
+                + hash01(r as i64, c as i64, seeds.noise)
+                - 1.0;
             *v = to_u8(acc + n * 7.3 / 255.0);
         }
     });

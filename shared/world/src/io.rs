@@ -84,13 +84,17 @@ pub fn read_geotiff<T: GdalType + Copy>(path: &Path) -> Result<Raster<T>, Raster
 }
 
 /// Writes a raster as a DEFLATE-compressed, tiled GeoTIFF.
-pub fn write_geotiff<T: GdalType + Copy>(path: &Path, raster: &Raster<T>) -> Result<(), RasterFileError> {
+pub fn write_geotiff<T: GdalType + Copy>(
+    path: &Path,
+    raster: &Raster<T>,
+) -> Result<(), RasterFileError> {
     let fail = |e: gdal::errors::GdalError| RasterFileError::Write {
         path: path.into(),
         reason: e.to_string(),
     };
     let driver = DriverManager::get_driver_by_name("GTiff").map_err(fail)?;
-    let options = RasterCreationOptions::from_iter(["COMPRESS=DEFLATE", "TILED=YES", "BIGTIFF=IF_SAFER"]);
+    let options =
+        RasterCreationOptions::from_iter(["COMPRESS=DEFLATE", "TILED=YES", "BIGTIFF=IF_SAFER"]);
     let mut ds = driver
         .create_with_band_type_with_options::<T, _>(path, raster.width, raster.height, 1, &options)
         .map_err(fail)?;
@@ -98,7 +102,8 @@ pub fn write_geotiff<T: GdalType + Copy>(path: &Path, raster: &Raster<T>) -> Res
     ds.set_projection(&raster.crs_wkt).map_err(fail)?;
     let mut band = ds.rasterband(1).map_err(fail)?;
     let mut buffer = Buffer::new((raster.width, raster.height), raster.data.clone());
-    band.write((0, 0), (raster.width, raster.height), &mut buffer).map_err(fail)?;
+    band.write((0, 0), (raster.width, raster.height), &mut buffer)
+        .map_err(fail)?;
     Ok(())
 }
 
@@ -114,7 +119,10 @@ pub(crate) fn same_crs(a: &str, b: &str) -> bool {
     if a == b {
         return true;
     }
-    match (gdal::spatial_ref::SpatialRef::from_wkt(a), gdal::spatial_ref::SpatialRef::from_wkt(b)) {
+    match (
+        gdal::spatial_ref::SpatialRef::from_wkt(a),
+        gdal::spatial_ref::SpatialRef::from_wkt(b),
+    ) {
         (Ok(x), Ok(y)) => x == y,
         _ => false,
     }

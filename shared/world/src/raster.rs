@@ -26,7 +26,14 @@ impl GeoTransform {
 
     /// GDAL's six numbers.
     pub fn to_gdal(&self) -> [f64; 6] {
-        [self.origin_e, self.pixel, 0.0, self.origin_n, 0.0, -self.pixel]
+        [
+            self.origin_e,
+            self.pixel,
+            0.0,
+            self.origin_n,
+            0.0,
+            -self.pixel,
+        ]
     }
 }
 
@@ -49,13 +56,19 @@ impl<T: Copy + Into<f64>> Raster<T> {
     /// Continuous pixel coordinates of a CRS point; pixel centres are at `i + 0.5`.
     #[inline]
     pub fn to_pixel(&self, e: f64, n: f64) -> (f64, f64) {
-        ((e - self.geo.origin_e) / self.geo.pixel, (self.geo.origin_n - n) / self.geo.pixel)
+        (
+            (e - self.geo.origin_e) / self.geo.pixel,
+            (self.geo.origin_n - n) / self.geo.pixel,
+        )
     }
 
     /// CRS coordinates of a continuous pixel position.
     #[inline]
     pub fn to_crs(&self, col: f64, row: f64) -> (f64, f64) {
-        (self.geo.origin_e + col * self.geo.pixel, self.geo.origin_n - row * self.geo.pixel)
+        (
+            self.geo.origin_e + col * self.geo.pixel,
+            self.geo.origin_n - row * self.geo.pixel,
+        )
     }
 
     /// Value of pixel `(col, row)`.
@@ -80,7 +93,10 @@ impl<T: Copy + Into<f64>> Raster<T> {
         let (fx, fy) = (x - x0 as f64, y - y0 as f64);
         let i = y0 * self.width + x0;
         let (a, b) = (self.data[i].into(), self.data[i + 1].into());
-        let (c, d) = (self.data[i + self.width].into(), self.data[i + self.width + 1].into());
+        let (c, d) = (
+            self.data[i + self.width].into(),
+            self.data[i + self.width + 1].into(),
+        );
         let top = a + (b - a) * fx;
         let bottom = c + (d - c) * fx;
         Some(top + (bottom - top) * fy)
@@ -110,7 +126,10 @@ mod tests {
         let mut data = vec![0f32; w * h];
         for r in 0..h {
             for c in 0..w {
-                let (e, n) = (1000.0 + (c as f64 + 0.5) * 2.0, 2000.0 - (r as f64 + 0.5) * 2.0);
+                let (e, n) = (
+                    1000.0 + (c as f64 + 0.5) * 2.0,
+                    2000.0 - (r as f64 + 0.5) * 2.0,
+                );
                 data[r * w + c] = plane(e, n) as f32;
             }
         }

@@ -75,13 +75,19 @@ impl World {
     /// Local `(x, y)` of CRS `(e, n)`.
     #[inline]
     pub fn to_local(&self, e: f64, n: f64) -> (f64, f64) {
-        (e - self.manifest.local_origin[0], n - self.manifest.local_origin[1])
+        (
+            e - self.manifest.local_origin[0],
+            n - self.manifest.local_origin[1],
+        )
     }
 
     /// CRS `(e, n)` of local `(x, y)`.
     #[inline]
     pub fn to_crs(&self, x: f64, y: f64) -> (f64, f64) {
-        (x + self.manifest.local_origin[0], y + self.manifest.local_origin[1])
+        (
+            x + self.manifest.local_origin[0],
+            y + self.manifest.local_origin[1],
+        )
     }
 
     /// Terrain height at local `(x, y)`, bilinear; `None` off the model.
@@ -122,7 +128,9 @@ impl World {
             .data
             .iter()
             .filter(|v| v.is_finite())
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v as f64), hi.max(v as f64)))
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
+                (lo.min(v as f64), hi.max(v as f64))
+            })
     }
 
     /// Loads `dir/world.json` and its rasters, checking that they agree.
@@ -132,22 +140,29 @@ impl World {
             path: path.clone(),
             reason: e.to_string(),
         })?;
-        let manifest: WorldManifest = serde_json::from_str(&text).map_err(|e| WorldError::Manifest {
-            path: path.clone(),
-            reason: e.to_string(),
-        })?;
+        let manifest: WorldManifest =
+            serde_json::from_str(&text).map_err(|e| WorldError::Manifest {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?;
         if manifest.version != 1 {
             return Err(WorldError::Manifest {
                 path,
                 reason: format!("version {} is not supported (expected 1)", manifest.version),
             });
         }
-        let (dem_path, template_path, camera_path) =
-            (dir.join(&manifest.dem), dir.join(&manifest.template), dir.join(&manifest.camera));
+        let (dem_path, template_path, camera_path) = (
+            dir.join(&manifest.dem),
+            dir.join(&manifest.template),
+            dir.join(&manifest.camera),
+        );
         let dem = read_geotiff::<f32>(&dem_path)?;
         let template = read_geotiff::<u8>(&template_path)?;
         let camera = read_geotiff::<u8>(&camera_path)?;
-        for (p, r) in [(&template_path, &template.crs_wkt), (&camera_path, &camera.crs_wkt)] {
+        for (p, r) in [
+            (&template_path, &template.crs_wkt),
+            (&camera_path, &camera.crs_wkt),
+        ] {
             if !same_crs(&dem.crs_wkt, r) {
                 return Err(WorldError::CrsMismatch {
                     a: dem_path.clone(),
@@ -166,19 +181,33 @@ impl World {
     }
 
     fn check_extents(&self) -> Result<(), WorldError> {
-        let (t, c, d) = (self.template.centre_extent(), self.camera.centre_extent(), self.dem.centre_extent());
+        let (t, c, d) = (
+            self.template.centre_extent(),
+            self.camera.centre_extent(),
+            self.dem.centre_extent(),
+        );
         let tol = self.template.geo.pixel.max(self.camera.geo.pixel);
-        let same = (t.0 - c.0).abs() <= tol && (t.1 - c.1).abs() <= tol && (t.2 - c.2).abs() <= tol && (t.3 - c.3).abs() <= tol;
+        let same = (t.0 - c.0).abs() <= tol
+            && (t.1 - c.1).abs() <= tol
+            && (t.2 - c.2).abs() <= tol
+            && (t.3 - c.3).abs() <= tol;
         if !same {
             return Err(WorldError::ExtentMismatch {
-                reason: format!("template covers {t:?} but camera-side orthophoto covers {c:?} (CRS units)"),
+                reason: format!(
+                    "template covers {t:?} but camera-side orthophoto covers {c:?} (CRS units)"
+                ),
             });
         }
         let dem_tol = self.dem.geo.pixel;
-        let covers = d.0 <= t.0 + dem_tol && d.1 <= t.1 + dem_tol && d.2 >= t.2 - dem_tol && d.3 >= t.3 - dem_tol;
+        let covers = d.0 <= t.0 + dem_tol
+            && d.1 <= t.1 + dem_tol
+            && d.2 >= t.2 - dem_tol
+            && d.3 >= t.3 - dem_tol;
         if !covers {
             return Err(WorldError::ExtentMismatch {
-                reason: format!("height model covers {d:?}, not the orthophotos' {t:?} (CRS units)"),
+                reason: format!(
+                    "height model covers {d:?}, not the orthophotos' {t:?} (CRS units)"
+                ),
             });
         }
         Ok(())

@@ -34,7 +34,12 @@ fn a_generated_world_round_trips_through_geotiff() {
     assert_eq!(back.manifest, world.manifest);
     // Local frame: the extent is where it was asked to be (pixel centres).
     let (x0, y0, x1, y1) = back.local_extent();
-    assert!((x0 - 1.0).abs() < 1e-9 && (y0 - 1.0).abs() < 1e-9 && (x1 - 1599.0).abs() < 1e-9 && (y1 - 1199.0).abs() < 1e-9);
+    assert!(
+        (x0 - 1.0).abs() < 1e-9
+            && (y0 - 1.0).abs() < 1e-9
+            && (x1 - 1599.0).abs() < 1e-9
+            && (y1 - 1199.0).abs() < 1e-9
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -63,11 +68,24 @@ fn the_default_world_has_real_relief_and_two_different_orthophotos() {
     let n = t.len() as f64;
     let mean = |v: &[u8]| v.iter().map(|&x| x as f64).sum::<f64>() / n;
     let (mt, mc) = (mean(t), mean(c));
-    let cov: f64 = t.iter().zip(c).map(|(&a, &b)| (a as f64 - mt) * (b as f64 - mc)).sum::<f64>() / n;
+    let cov: f64 = t
+        .iter()
+        .zip(c)
+        .map(|(&a, &b)| (a as f64 - mt) * (b as f64 - mc))
+        .sum::<f64>()
+        / n;
     let sd = |v: &[u8], m: f64| (v.iter().map(|&x| (x as f64 - m).powi(2)).sum::<f64>() / n).sqrt();
     let corr = cov / (sd(t, mt) * sd(c, mc));
-    assert!((0.3..0.95).contains(&corr), "template/camera correlation {corr:.2}");
-    let mad = t.iter().zip(c).map(|(&a, &b)| (a as f64 - b as f64).abs()).sum::<f64>() / n;
+    assert!(
+        (0.3..0.95).contains(&corr),
+        "template/camera correlation {corr:.2}"
+    );
+    let mad = t
+        .iter()
+        .zip(c)
+        .map(|(&a, &b)| (a as f64 - b as f64).abs())
+        .sum::<f64>()
+        / n;
     assert!(mad > 10.0, "mean absolute difference {mad:.1} DN");
 }
 
@@ -78,7 +96,9 @@ fn missing_and_unreadable_rasters_are_named() {
     world.save(&dir).unwrap();
     std::fs::remove_file(dir.join("camera.tif")).unwrap();
     match World::load(&dir) {
-        Err(WorldError::Raster(RasterFileError::Missing { path })) => assert!(path.ends_with("camera.tif")),
+        Err(WorldError::Raster(RasterFileError::Missing { path })) => {
+            assert!(path.ends_with("camera.tif"))
+        }
         other => panic!("{other:?}"),
     }
     std::fs::write(dir.join("camera.tif"), b"this is not a GeoTIFF").unwrap();
@@ -89,7 +109,10 @@ fn missing_and_unreadable_rasters_are_named() {
         other => panic!("{other:?}"),
     }
     std::fs::remove_file(dir.join("world.json")).unwrap();
-    assert!(matches!(World::load(&dir), Err(WorldError::Manifest { .. })));
+    assert!(matches!(
+        World::load(&dir),
+        Err(WorldError::Manifest { .. })
+    ));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -100,15 +123,23 @@ fn mismatched_crs_or_extent_is_refused() {
     world.save(&dir).unwrap();
     // Camera side in another CRS (WGS 84 geographic).
     let mut other = world.camera.clone();
-    other.crs_wkt = gdal::spatial_ref::SpatialRef::from_epsg(4326).unwrap().to_wkt().unwrap();
+    other.crs_wkt = gdal::spatial_ref::SpatialRef::from_epsg(4326)
+        .unwrap()
+        .to_wkt()
+        .unwrap();
     write_geotiff(&dir.join("camera.tif"), &other).unwrap();
-    assert!(matches!(World::load(&dir), Err(WorldError::CrsMismatch { .. })));
+    assert!(matches!(
+        World::load(&dir),
+        Err(WorldError::CrsMismatch { .. })
+    ));
     // Camera side shifted 500 m east.
     let mut shifted = world.camera.clone();
     shifted.geo.origin_e += 500.0;
     write_geotiff(&dir.join("camera.tif"), &shifted).unwrap();
     match World::load(&dir) {
-        Err(e @ WorldError::ExtentMismatch { .. }) => assert!(e.to_string().contains("camera"), "{e}"),
+        Err(e @ WorldError::ExtentMismatch { .. }) => {
+            assert!(e.to_string().contains("camera"), "{e}")
+        }
         other => panic!("{other:?}"),
     }
     let _ = std::fs::remove_dir_all(&dir);

@@ -1,0 +1,136 @@
+//! `lodestar world generate|preview`: the default world and a look at it.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use lodestar_geometry::{CameraPose, PinholeCamera};
+use lodestar_render::FrameRenderer;
+use lodestar_world::generate::{generate_world, WorldSpec};
+use lodestar_world::World;
+use nalgebra::Vector3;
+
+/// `lodestar world ...`
+#[derive(Args)]
+pub struct WorldArgs {
+    #[command(subcommand)]
+    command: WorldCommand,
+}
+
+#[derive(Subcommand)]
+enum WorldCommand {
+    /// Generate the default world (12 km x 12 km at 2 m per pixel) from a seed.
+    Generate {
+        /// The seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output folder (world.json, dem.tif, template.tif, camera.tif).
+        #[arg(long, default_value = "out/world")]
+        out: PathBuf,
+        /// Pixel size, m.
+        #[arg(long, default_value_t = 2.0)]
+        pixel: f64,
+    },
+    /// Write a PNG with the template patch, the camera-side patch and the frame
+    /// rendered from a nadir camera over local (x, y).
+    Preview {
+        /// The world folder.
+        #[arg(long, default_value = "out/world")]
+        world: PathBuf,
+        /// Local x of the camera, m.
+        #[arg(long, default_value_t = 1000.0)]
+        x: f64,
+        /// Local y of the camera, m.
+        #[arg(long, default_value_t = 0.0)]
+        y: f64,
+        /// Height of the camera above the local origin's datum, m.
+        #[arg(long, default_value_t = 1400.0)]
+        altitude: f64,
+        /// Output PNG.
+        #[arg(long, default_value = "out/world/preview.png")]
+        out: PathBuf,
+    },
+}
+
+/// Runs the command.
+pub fn run(args: &WorldArgs) -> Result<()> {
+    match &args.command {
+        WorldCommand::Generate { seed, out, pixel } => {
+            let spec = WorldSpec {
+                seed: *seed,
+                pixel: *pixel,
+                ..Default::default()
+            };
+            let bar = ProgressBar::new(5).with_style(
+                ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg}")
+                    .expect("template")
+                    .progress_chars("=> "),
+            );
+            bar.set_prefix("world");
+            bar.set_message("terrain, land cover, two suns, clouds");
+            let world = generate_world(&spec, &|done, _| bar.set_position(done as u64))
+                .map_err(anyhow::Error::msg)?;
+            bar.set_message("writing GeoTIFFs");
+            world
+                .save(out)
+                .with_context(|| format!("writing the world to {}", out.display()))?;
+            bar.set_position(5);
+            bar.finish_with_message(format!(
+                "{} in {}",
+                world.manifest.description,
+                out.display()
+            ));
+            Ok(())
+        }
+        WorldCommand::Preview {
+            world,
+            x,
+            y,
+            altitude,
+            out,
+        } => {
+            let world = World::load(world)
+                .with_context(|| format!("loading the world in {}", world.display()))?;
+            let camera = PinholeCamera::new(554.0, 554.0, 320.0, 240.0);
+            let renderer = FrameRenderer::new(&world, camera, 640, 480);
+            let pose = CameraPose::looking_down(Vector3::new(*x, *y, *altitude), 0.0);
+            let mut frame = vec![0u8; 640 * 480];
+            renderer.render(&pose, &mut frame)?;
+            // Orthophoto patches around the nadir point with the frame's ground sample distance.
+            let ground = world.height(*x, *y).unwrap_or(0.0);
+            let gsd = (altitude - ground) / camera.fx;
+            let patch = |value: &dyn Fn(f64, f64) -> Option<f64>| -> Vec<u8> {
+                let mut out = vec![0u8; 480 * 480];
+                for r in 0..480 {
+                    for c in 0..480 {
+                        // Image x points east (heading 0), image y south.
+                        let (px, py) = (x + (c as f64 - 240.0) * gsd, y - (r as f64 - 240.0) * gsd);
+                        out[r * 480 + c] =
+                            value(px, py).unwrap_or(0.0).round().clamp(0.0, 255.0) as u8;
+                    }
+                }
+                out
+            };
+            let template = patch(&|a, b| world.template_value(a, b));
+            let camera_side = patch(&|a, b| world.camera_value(a, b));
+            let (w, h, data) = lodestar_plots::side_by_side(
+                &[
+                    (480, 480, &template),
+                    (480, 480, &camera_side),
+                    (640, 480, &frame),
+                ],
+                8,
+            );
+            if let Some(dir) = out.parent() {
+                std::fs::create_dir_all(dir)?;
+            }
+            lodestar_plots::write_gray_png(out, w, h, &data)?;
+            eprintln!(
+                "wrote {} (template | camera side | rendered frame, {gsd:.2} m per pixel)",
+                out.display()
+            );
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,477 @@
+//! Feature points of a gray image and their matching, through OpenCV 4.6.
+//!
+//! The map is built offline, so it can afford ASIFT (OpenCV's
+//! `AffineFeature`, which simulates the views of a range of camera tilts
+//! and runs a detector on each); in flight the detector must fit the tick,
+//! so a frame uses the plain detector whose descriptors the map holds:
+//! `asift` and `sift` maps match `sift` frames, `asift-orb` and `orb` maps
+//! match `orb` frames, `akaze` matches `akaze`.
+//!
+//! Matching is brute force over the candidate descriptors (OpenCV's
+//! `BFMatcher`, SIMD), with Lowe's ratio test on the two nearest and a
+//! mutual check (the map descriptor's own nearest frame descriptor must be
+//! the query), so that a correspondence is kept only when it is unambiguous
+//! both ways.
+#![deny(missing_docs)]
+
+use std::str::FromStr;
+use std::time::{Duration, Instant};
+
+use nalgebra::Vector2;
+use opencv::core::{self as cv, DMatch, KeyPoint, Mat, Ptr, Vector, CV_8UC1};
+use opencv::features2d::{self, Feature2D};
+use opencv::prelude::*;
+
+/// Which detector and descriptor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum DetectorKind {
+    /// ORB: FAST corners, rotated BRIEF, 32-byte binary descriptors.
+    Orb,
+    /// SIFT: DoG blobs, 128 floats.
+    Sift,
+    /// AKAZE: nonlinear scale space, 61-byte binary descriptors.
+    Akaze,
+    /// ASIFT: `AffineFeature` over SIFT (map building only).
+    Asift,
+    /// `AffineFeature` over ORB (map building only).
+    AsiftOrb,
+}
+
+impl DetectorKind {
+    /// Every kind, in the order the benchmark reports them.
+    pub const ALL: [DetectorKind; 5] = [
+        DetectorKind::Orb,
+        DetectorKind::Akaze,
+        DetectorKind::Sift,
+        DetectorKind::AsiftOrb,
+        DetectorKind::Asift,
+    ];
+
+    /// The command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            DetectorKind::Orb => "orb",
+            DetectorKind::Sift => "sift",
+            DetectorKind::Akaze => "akaze",
+            DetectorKind::Asift => "asift",
+            DetectorKind::AsiftOrb => "asift-orb",
+        }
+    }
+
+    /// The descriptor these features carry.
+    pub fn family(self) -> DescriptorFamily {
+        match self {
+            DetectorKind::Orb | DetectorKind::AsiftOrb => DescriptorFamily::Orb,
+            DetectorKind::Sift | DetectorKind::Asift => DescriptorFamily::Sift,
+            DetectorKind::Akaze => DescriptorFamily::Akaze,
+        }
+    }
+
+    /// The plain detector a frame uses against a map of this kind.
+    pub fn in_flight(self) -> DetectorKind {
+        match self {
+            DetectorKind::Asift => DetectorKind::Sift,
+            DetectorKind::AsiftOrb => DetectorKind::Orb,
+            other => other,
+        }
+    }
+
+    /// The stable code stored in map files.
+    pub fn code(self) -> u8 {
+        match self {
+            DetectorKind::Orb => 1,
+            DetectorKind::Sift => 2,
+            DetectorKind::Akaze => 3,
+            DetectorKind::Asift => 4,
+            DetectorKind::AsiftOrb => 5,
+        }
+    }
+
+    /// The kind of a stored code.
+    pub fn from_code(code: u8) -> Option<Self> {
+        DetectorKind::ALL.into_iter().find(|k| k.code() == code)
+    }
+}
+
+impl FromStr for DetectorKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        DetectorKind::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| {
+                format!("unknown detector '{s}': expected orb, sift, akaze, asift or asift-orb")
+            })
+    }
+}
+
+/// The descriptor type: what can be matched against what.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DescriptorFamily {
+    /// 32 bytes, Hamming distance.
+    Orb,
+    /// 128 floats, L2 distance.
+    Sift,
+    /// 61 bytes, Hamming distance.
+    Akaze,
+}
+
+impl DescriptorFamily {
+    /// Bytes per descriptor.
+    pub fn bytes(self) -> usize {
+        match self {
+            DescriptorFamily::Orb => 32,
+            DescriptorFamily::Sift => 128 * 4,
+            DescriptorFamily::Akaze => 61,
+        }
+    }
+
+    /// OpenCV's element type of a descriptor row.
+    pub fn mat_type(self) -> i32 {
+        match self {
+            DescriptorFamily::Sift => cv::CV_32F,
+            _ => cv::CV_8U,
+        }
+    }
+
+    /// Elements per row.
+    pub fn columns(self) -> i32 {
+        match self {
+            DescriptorFamily::Sift => 128,
+            other => other.bytes() as i32,
+        }
+    }
+
+    fn norm(self) -> i32 {
+        match self {
+            DescriptorFamily::Sift => cv::NORM_L2,
+            _ => cv::NORM_HAMMING,
+        }
+    }
+}
+
+/// Why features could not be extracted or matched.
+#[derive(Debug, thiserror::Error)]
+pub enum FeatureError {
+    /// OpenCV failed.
+    #[error("OpenCV: {0}")]
+    OpenCv(#[from] opencv::Error),
+    /// The image buffer does not match its size.
+    #[error("image buffer holds {got} bytes, {width}x{height} needs {expected}")]
+    ImageSize {
+        /// Bytes given.
+        got: usize,
+        /// Bytes needed.
+        expected: usize,
+        /// Width.
+        width: usize,
+        /// Height.
+        height: usize,
+    },
+    /// Descriptors of different families cannot be matched.
+    #[error("cannot match {query:?} descriptors against {train:?} descriptors")]
+    FamilyMismatch {
+        /// The frame's family.
+        query: DescriptorFamily,
+        /// The map's family.
+        train: DescriptorFamily,
+    },
+}
+
+/// Feature points of one image with their descriptors (one row each).
+pub struct Features {
+    /// Pixel positions, image coordinates (column, row).
+    pub points: Vec<Vector2<f64>>,
+    /// Detector responses (strength).
+    pub responses: Vec<f32>,
+    /// Descriptors, one row per point.
+    pub descriptors: Mat,
+    /// Their family.
+    pub family: DescriptorFamily,
+}
+
+impl Features {
+    /// Number of points.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// True when there are none.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// Descriptor `i` as bytes.
+    pub fn descriptor_bytes(&self, i: usize) -> opencv::Result<&[u8]> {
+        let row = self.descriptors.row(i as i32)?;
+        let bytes = self.family.bytes();
+        // SAFETY of the slice: a row of a continuous Mat is `bytes` contiguous bytes
+        // that live as long as `self.descriptors`.
+        let ptr = row.data();
+        Ok(unsafe { std::slice::from_raw_parts(ptr, bytes) })
+    }
+}
+
+/// A detector with a feature limit and a per-frame time budget.
+pub struct Detector {
+    kind: DetectorKind,
+    inner: Ptr<Feature2D>,
+    max_features: usize,
+    budget: Option<Duration>,
+    /// Time of the last extraction.
+    pub last_time: Duration,
+}
+
+fn create(kind: DetectorKind, max_features: usize) -> opencv::Result<Ptr<Feature2D>> {
+    let n = max_features.min(i32::MAX as usize) as i32;
+    let orb = |n: i32| {
+        features2d::ORB::create(
+            n,
+            1.2,
+            8,
+            31,
+            0,
+            2,
+            features2d::ORB_ScoreType::HARRIS_SCORE,
+            31,
+            8,
+        )
+    };
+    let sift = |n: i32| features2d::SIFT::create(n, 3, 0.04, 10.0, 1.6);
+    Ok(match kind {
+        DetectorKind::Orb => orb(n)?.into(),
+        DetectorKind::Sift => sift(n)?.into(),
+        DetectorKind::Akaze => features2d::AKAZE::create(
+            features2d::AKAZE_DescriptorType::DESCRIPTOR_MLDB,
+            0,
+            3,
+            0.001,
+            4,
+            4,
+            features2d::KAZE_DiffusivityType::DIFF_PM_G2,
+        )?
+        .into(),
+        // The affine simulations each get a share of the features.
+        DetectorKind::Asift => features2d::AffineFeature::create(
+            &sift((n / 8).max(100))?.into(),
+            5,
+            0,
+            2f32.sqrt(),
+            72.0,
+        )?
+        .into(),
+        DetectorKind::AsiftOrb => features2d::AffineFeature::create(
+            &orb((n / 8).max(100))?.into(),
+            5,
+            0,
+            2f32.sqrt(),
+            72.0,
+        )?
+        .into(),
+    })
+}
+
+impl Detector {
+    /// A detector keeping at most `max_features` points (the strongest).
+    pub fn new(kind: DetectorKind, max_features: usize) -> Result<Self, FeatureError> {
+        Ok(Self {
+            kind,
+            inner: create(kind, max_features)?,
+            max_features,
+            budget: None,
+            last_time: Duration::ZERO,
+        })
+    }
+
+    /// With a per-frame time budget: after a frame over budget the feature
+    /// limit drops by 20%, after a frame under 70% of it it grows back by 10%
+    /// up to the configured limit.
+    pub fn with_budget(mut self, budget: Duration) -> Self {
+        self.budget = Some(budget);
+        self
+    }
+
+    /// The kind.
+    pub fn kind(&self) -> DetectorKind {
+        self.kind
+    }
+
+    /// The current feature limit (moves under a time budget).
+    pub fn feature_limit(&self) -> usize {
+        self.max_features
+    }
+
+    /// Features of an 8-bit gray image, `width * height` bytes row-major.
+    pub fn detect(
+        &mut self,
+        image: &[u8],
+        width: usize,
+        height: usize,
+    ) -> Result<Features, FeatureError> {
+        if image.len() != width * height {
+            return Err(FeatureError::ImageSize {
+                got: image.len(),
+                expected: width * height,
+                width,
+                height,
+            });
+        }
+        let start = Instant::now();
+        let mat = Mat::new_rows_cols_with_data(height as i32, width as i32, image)?;
+        debug_assert_eq!(mat.typ(), CV_8UC1);
+        let mut keypoints: Vector<KeyPoint> = Vector::new();
+        let mut descriptors = Mat::default();
+        self.inner.detect_and_compute(
+            &mat,
+            &cv::no_array(),
+            &mut keypoints,
+            &mut descriptors,
+            false,
+        )?;
+        // Keep the strongest `max_features` (SIFT and AKAZE ignore or lack a limit).
+        let mut order: Vec<usize> = (0..keypoints.len()).collect();
+        if order.len() > self.max_features {
+            order.sort_by(|&a, &b| {
+                let (ra, rb) = (
+                    keypoints.get(a).map_or(0.0, |k| k.response()),
+                    keypoints.get(b).map_or(0.0, |k| k.response()),
+                );
+                rb.total_cmp(&ra)
+            });
+            order.truncate(self.max_features);
+        }
+        let family = self.kind.family();
+        let mut kept = Mat::new_rows_cols_with_default(
+            order.len() as i32,
+            family.columns(),
+            family.mat_type(),
+            cv::Scalar::all(0.0),
+        )?;
+        let mut points = Vec::with_capacity(order.len());
+        let mut responses = Vec::with_capacity(order.len());
+        for (row, &i) in order.iter().enumerate() {
+            let k = keypoints.get(i)?;
+            points.push(Vector2::new(k.pt().x as f64, k.pt().y as f64));
+            responses.push(k.response());
+            let src = descriptors.row(i as i32)?;
+            let mut dst = kept.row_mut(row as i32)?;
+            src.copy_to(&mut dst)?;
+        }
+        self.last_time = start.elapsed();
+        if let Some(budget) = self.budget {
+            if self.last_time > budget && self.max_features > 100 {
+                self.set_limit(self.max_features * 4 / 5)?;
+            } else if self.last_time.as_secs_f64() < 0.7 * budget.as_secs_f64() {
+                self.set_limit(self.max_features * 11 / 10 + 1)?;
+            }
+        }
+        Ok(Features {
+            points,
+            responses,
+            descriptors: kept,
+            family,
+        })
+    }
+
+    fn set_limit(&mut self, n: usize) -> opencv::Result<()> {
+        if n != self.max_features {
+            self.max_features = n;
+            if matches!(self.kind, DetectorKind::Orb) {
+                self.inner = create(self.kind, n)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A descriptor match between a query (frame) row and a train (map) row.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DescriptorMatch {
+    /// Row of the query descriptors.
+    pub query: usize,
+    /// Row of the train descriptors.
+    pub train: usize,
+    /// Descriptor distance.
+    pub distance: f32,
+    /// Nearest over second-nearest distance (lower is more distinctive).
+    pub ratio: f32,
+}
+
+/// Ratio test and mutual check settings.
+#[derive(Clone, Copy, Debug)]
+pub struct MatchOptions {
+    /// Keep a match when nearest / second nearest is below this (Lowe: 0.8).
+    pub ratio: f32,
+    /// Require the train row's nearest query row to be the query row.
+    pub mutual: bool,
+}
+
+impl Default for MatchOptions {
+    fn default() -> Self {
+        Self {
+            ratio: 0.8,
+            mutual: true,
+        }
+    }
+}
+
+/// Matches `query` rows against `train` rows of the same family.
+pub fn match_descriptors(
+    query: &Mat,
+    query_family: DescriptorFamily,
+    train: &Mat,
+    train_family: DescriptorFamily,
+    options: &MatchOptions,
+) -> Result<Vec<DescriptorMatch>, FeatureError> {
+    if query_family != train_family {
+        return Err(FeatureError::FamilyMismatch {
+            query: query_family,
+            train: train_family,
+        });
+    }
+    if query.rows() == 0 || train.rows() < 2 {
+        return Ok(Vec::new());
+    }
+    let matcher = features2d::BFMatcher::create(query_family.norm(), false)?;
+    let mut knn: Vector<Vector<DMatch>> = Vector::new();
+    matcher.knn_train_match(query, train, &mut knn, 2, &cv::no_array(), false)?;
+    let reverse_best: Option<Vec<i32>> = if options.mutual {
+        let mut back: Vector<DMatch> = Vector::new();
+        matcher.train_match(train, query, &mut back, &cv::no_array())?;
+        let mut best = vec![-1; train.rows() as usize];
+        for m in back.iter() {
+            best[m.query_idx as usize] = m.train_idx;
+        }
+        Some(best)
+    } else {
+        None
+    };
+    let mut out = Vec::new();
+    for pair in knn.iter() {
+        if pair.len() < 2 {
+            continue;
+        }
+        let (a, b) = (pair.get(0)?, pair.get(1)?);
+        let ratio = if b.distance > 0.0 {
+            a.distance / b.distance
+        } else {
+            1.0
+        };
+        if ratio >= options.ratio {
+            continue;
+        }
+        if let Some(best) = &reverse_best {
+            if best[a.train_idx as usize] != a.query_idx {
+                continue;
+            }
+        }
+        out.push(DescriptorMatch {
+            query: a.query_idx as usize,
+            train: a.train_idx as usize,
+            distance: a.distance,
+            ratio,
+        });
+    }
+    Ok(out)
+}

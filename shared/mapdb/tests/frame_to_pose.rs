@@ -1,0 +1,157 @@
+//! Frames rendered over an observation area of the default world give pose
+//! fixes: render, detect, match against the map near the predicted
+//! footprint, P3P-RANSAC. And the map's landmarks lie on the terrain.
+//!
+//! Tolerance of a fix: centre within 15 m and attitude within 1 degree.
+//! Derivation: ORB keypoints of the camera-side frame and of the template
+//! differ by a reprojection RMS of about 1.3 px (measured: two suns, blur,
+//! sensor response); with about 100 inliers the least-squares covariance of
+//! the centre has a standard deviation of 3 to 5 m, and nadir geometry couples
+//! it to tilt (1000 m times the attitude error). The keypoint shifts are
+//! correlated across a frame (the same hillshade change moves many corners
+//! alike), so errors reach 2 to 2.5 times that sigma; 15 m is 3 times the
+//! largest sigma, and 1 degree is 15 m over the 1000 m range with margin.
+
+use lodestar_features::{Detector, DetectorKind};
+use lodestar_geometry::{estimate_pose, CameraPose, PinholeCamera, PoseOptions, PosePrior};
+use lodestar_mapdb::{footprint, match_frame, Area, BuildOptions, FrameMatchOptions, MapDatabase};
+use lodestar_render::FrameRenderer;
+use lodestar_synthetic::{normal3, rng_for};
+use lodestar_world::generate::{generate_world, terrain_height, WorldSpec};
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use rand::Rng;
+
+fn spec() -> WorldSpec {
+    // A part of the default world (same seed and grid, so the same pixels).
+    WorldSpec {
+        extent: (1000.0, -1200.0, 4000.0, 1200.0),
+        ..Default::default()
+    }
+}
+
+const AREA: Area = Area {
+    x0: 1700.0,
+    y0: -900.0,
+    x1: 3300.0,
+    y1: 900.0,
+};
+
+#[test]
+fn rendered_frames_give_fixes_at_the_nominal_altitude() {
+    let world = generate_world(&spec(), &|_, _| {}).unwrap();
+    let kind = DetectorKind::Orb;
+    let options = BuildOptions {
+        detector: kind,
+        ..Default::default()
+    };
+    let map = MapDatabase::build(&world, &[AREA], &options, &|_, _| {}).unwrap();
+    let camera = PinholeCamera::new(554.0, 554.0, 320.0, 240.0);
+    let renderer = FrameRenderer::new(&world, camera, 640, 480);
+    let mut detector = Detector::new(kind.in_flight(), 1500).unwrap();
+    let mut rng = rng_for("frame_to_pose");
+    let heights = world.height_range();
+    let frames = 30;
+    let (mut ok, mut worst) = (0, 0.0f64);
+    let mut frame = vec![0u8; 640 * 480];
+    for _ in 0..frames {
+        // Nominal altitude: 1000 m above the ground, heading anywhere, 2 degree tilt noise.
+        let (x, y) = (
+            rng.random_range(2300.0..2700.0),
+            rng.random_range(-200.0..200.0),
+        );
+        let ground = world.height(x, y).unwrap();
+        let nadir = CameraPose::looking_down(
+            Vector3::new(x, y, ground + 1000.0),
+            rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+        );
+        let tilt = Rotation3::new(normal3(&mut rng) * 2f64.to_radians()).into_inner();
+        let truth = CameraPose::new(tilt * nadir.rotation, nadir.centre);
+        renderer.render(&truth, &mut frame).unwrap();
+        let features = detector.detect(&frame, 640, 480).unwrap();
+        // The filter's prediction: 20 m off per axis, attitude known to 3 degrees.
+        let prior = PosePrior {
+            pose: CameraPose::new(truth.rotation, truth.centre + normal3(&mut rng) * 20.0),
+            centre_covariance: Matrix3::identity() * 400.0,
+            landmark_covariance: Matrix3::identity() * 4.0,
+            attitude_sigma: 3f64.to_radians(),
+            pixel_sigma: 1.5,
+        };
+        let area = footprint(&camera, (640, 480), Some(&prior), heights);
+        let corr = match_frame(
+            &map,
+            &features,
+            area.as_ref(),
+            &FrameMatchOptions::default(),
+        )
+        .unwrap();
+        let pixels: Vec<_> = corr.iter().map(|c| c.pixel).collect();
+        let points: Vec<_> = corr.iter().map(|c| c.landmark).collect();
+        if let Ok(fix) = estimate_pose(&camera, &pixels, &points, &PoseOptions::default(), None) {
+            let e = fix.pose.centre_distance_to(&truth);
+            let a = fix.pose.rotation_angle_to(&truth).to_degrees();
+            worst = worst.max(e);
+            if e < 15.0 && a < 1.0 {
+                ok += 1;
+            }
+        }
+    }
+    println!(
+        "{}: {ok}/{frames} fixes within 15 m and 1 degree, worst error {worst:.1} m",
+        kind.name()
+    );
+    assert!(ok as f64 >= 0.9 * frames as f64, "{ok}/{frames}");
+}
+
+#[test]
+fn landmarks_lie_on_the_terrain_within_interpolation_error() {
+    let spec = spec();
+    let world = generate_world(&spec, &|_, _| {}).unwrap();
+    let options = BuildOptions {
+        detector: DetectorKind::Orb,
+        ..Default::default()
+    };
+    let map = MapDatabase::build(&world, &[AREA], &options, &|_, _| {}).unwrap();
+    assert!(map.landmarks.len() > 1000);
+    let p = spec.pixel;
+    let h = |x: f64, y: f64| terrain_height(&spec, x, y);
+    let mut worst_ratio: f64 = 0.0;
+    for l in &map.landmarks {
+        let (x, y, z) = (l.position.x, l.position.y, l.position.z);
+        assert!(AREA.contains(x, y));
+        // Bilinear interpolation error bound: p²/8 (|h_xx| + |h_yy|) + p²/4 |h_xy|,
+        // second derivatives by central differences, worst over the post cell,
+        // plus the f32 rounding of the stored heights.
+        let mut bound: f64 = 0.0;
+        for (dx, dy) in [
+            (-p, -p),
+            (-p, 0.0),
+            (-p, p),
+            (0.0, -p),
+            (0.0, 0.0),
+            (0.0, p),
+            (p, -p),
+            (p, 0.0),
+            (p, p),
+        ] {
+            let (cx, cy, s) = (x + dx, y + dy, p / 2.0);
+            let hxx = (h(cx + s, cy) - 2.0 * h(cx, cy) + h(cx - s, cy)) / (s * s);
+            let hyy = (h(cx, cy + s) - 2.0 * h(cx, cy) + h(cx, cy - s)) / (s * s);
+            let hxy = (h(cx + s, cy + s) - h(cx + s, cy - s) - h(cx - s, cy + s)
+                + h(cx - s, cy - s))
+                / (4.0 * s * s);
+            bound = bound.max(p * p / 8.0 * (hxx.abs() + hyy.abs()) + p * p / 4.0 * hxy.abs());
+        }
+        let bound = bound + 1e-4 * z.abs().max(1.0);
+        let err = (z - h(x, y)).abs();
+        assert!(
+            err <= bound,
+            "landmark at ({x:.1}, {y:.1}): {err:.4} m off the terrain, bound {bound:.4} m"
+        );
+        worst_ratio = worst_ratio.max(err / bound);
+    }
+    println!(
+        "{} landmarks, worst error at {:.0}% of its bound",
+        map.landmarks.len(),
+        worst_ratio * 100.0
+    );
+}

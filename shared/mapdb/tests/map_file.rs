@@ -1,0 +1,100 @@
+//! The map file: round trip, and a clear error for every way it can be wrong.
+
+use lodestar_features::DetectorKind;
+use lodestar_mapdb::{world_fingerprint, Area, BuildOptions, MapDatabase, MapFileError};
+use lodestar_world::generate::{generate_world, WorldSpec};
+
+fn small_world(seed: u64) -> lodestar_world::World {
+    let spec = WorldSpec {
+        seed,
+        extent: (0.0, 0.0, 1200.0, 1000.0),
+        ..Default::default()
+    };
+    generate_world(&spec, &|_, _| {}).unwrap()
+}
+
+fn map_of(world: &lodestar_world::World) -> MapDatabase {
+    let area = Area {
+        x0: 100.0,
+        y0: 100.0,
+        x1: 1100.0,
+        y1: 900.0,
+    };
+    let options = BuildOptions {
+        detector: DetectorKind::Orb,
+        ..Default::default()
+    };
+    MapDatabase::build(world, &[area], &options, &|_, _| {}).unwrap()
+}
+
+fn temp(name: &str) -> std::path::PathBuf {
+    std::env::temp_dir().join(format!("lodestar-map-{name}-{}.ldmap", std::process::id()))
+}
+
+#[test]
+fn round_trip_and_spatial_index() {
+    let world = small_world(11);
+    let map = map_of(&world);
+    assert!(map.landmarks.len() > 500);
+    let path = temp("roundtrip");
+    map.save(&path).unwrap();
+    let back = MapDatabase::load(&path, Some(world_fingerprint(&world))).unwrap();
+    assert_eq!(back.landmarks, map.landmarks);
+    assert_eq!(back.descriptors, map.descriptors);
+    assert_eq!(back.cell_starts, map.cell_starts);
+    // The index returns exactly the landmarks inside a query box.
+    let q = Area {
+        x0: 300.0,
+        y0: 250.0,
+        x1: 640.0,
+        y1: 700.0,
+    };
+    let mut got = back.candidates(&q);
+    got.sort();
+    let expected: Vec<usize> = (0..back.landmarks.len())
+        .filter(|&i| q.contains(back.landmarks[i].position.x, back.landmarks[i].position.y))
+        .collect();
+    assert_eq!(got, expected);
+    let _ = std::fs::remove_file(&path);
+}
+
+#[test]
+fn corrupt_truncated_foreign_and_mismatched_files_are_refused() {
+    let world = small_world(12);
+    let map = map_of(&world);
+    let path = temp("bad");
+    map.save(&path).unwrap();
+    let good = std::fs::read(&path).unwrap();
+
+    let mut flipped = good.clone();
+    let middle = flipped.len() / 2;
+    flipped[middle] ^= 0x40;
+    std::fs::write(&path, &flipped).unwrap();
+    assert!(matches!(
+        MapDatabase::load(&path, None),
+        Err(MapFileError::Checksum { .. })
+    ));
+
+    std::fs::write(&path, &good[..good.len() - 1000]).unwrap();
+    let e = MapDatabase::load(&path, None).unwrap_err();
+    assert!(matches!(e, MapFileError::Truncated { .. }), "{e}");
+    assert!(e.to_string().contains("truncated"));
+
+    std::fs::write(&path, b"GIF89a not a map at all, not at all").unwrap();
+    assert!(matches!(
+        MapDatabase::load(&path, None),
+        Err(MapFileError::BadMagic { .. })
+    ));
+
+    std::fs::write(&path, &good).unwrap();
+    let other = small_world(13);
+    let e = MapDatabase::load(&path, Some(world_fingerprint(&other))).unwrap_err();
+    assert!(matches!(e, MapFileError::WorldMismatch { .. }), "{e}");
+
+    let missing = temp("missing-file");
+    assert!(matches!(
+        MapDatabase::load(&missing, None),
+        Err(MapFileError::Io { .. })
+    ));
+    let _ = std::fs::remove_file(&path);
+}
