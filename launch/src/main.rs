@@ -3,6 +3,7 @@
 
 mod correspondences_csv;
 mod demo;
+mod map_cmd;
 mod montecarlo_cmd;
 mod pose_cmd;
 mod world_cmd;
@@ -28,6 +29,8 @@ enum Command {
     Montecarlo(montecarlo_cmd::MonteCarloArgs),
     /// The world: generate the default one, or preview one.
     World(world_cmd::WorldArgs),
+    /// The map database: build it from a world's template orthophoto.
+    Map(map_cmd::MapArgs),
 }
 
 fn main() {
@@ -37,6 +40,7 @@ fn main() {
         Command::Demo(args) => demo::run(&args),
         Command::Montecarlo(args) => montecarlo_cmd::run(&args),
         Command::World(args) => world_cmd::run(&args),
+        Command::Map(args) => map_cmd::run(&args),
     };
     if let Err(err) = result {
         eprintln!("lodestar: error: {err:#}");

@@ -238,7 +238,8 @@ fn create(kind: DetectorKind, max_features: usize) -> opencv::Result<Ptr<Feature
             8,
         )
     };
-    let sift = |n: i32| features2d::SIFT::create(n, 3, 0.04, 10.0, 1.6);
+    // A contrast threshold of 0.01 instead of 0.04: aerial and satellite imagery is low in contrast.
+    let sift = |n: i32| features2d::SIFT::create(n, 3, 0.01, 10.0, 1.6);
     Ok(match kind {
         DetectorKind::Orb => orb(n)?.into(),
         DetectorKind::Sift => sift(n)?.into(),

@@ -28,7 +28,9 @@ pub mod matching;
 
 pub use database::{Area, BuildOptions, Landmark, MapDatabase};
 pub use file::MapFileError;
-pub use matching::{footprint, match_frame, Correspondence, FrameMatchOptions};
+pub use matching::{
+    footprint, guided_radius, match_frame, match_frame_guided, Correspondence, FrameMatchOptions,
+};
 
 use lodestar_world::World;
 

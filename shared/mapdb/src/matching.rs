@@ -1,8 +1,21 @@
 //! Matching a frame's features to the map near the predicted footprint.
+//!
+//! With a prior (the filter's prediction), [`match_frame_guided`] projects
+//! every landmark of the footprint into the predicted image and compares a
+//! frame feature only with the landmarks predicted within a radius that the
+//! prior's covariance sets (three standard deviations of position and
+//! attitude, seen in pixels): the prediction gate of the paper's section 5
+//! applied already to the search. The distances are computed here (Hamming
+//! on 64-bit words, L2 on floats); that is both narrower and far cheaper
+//! than a brute-force pass over the footprint. Without a prior,
+//! [`match_frame`] searches the whole map (or an area) by brute force.
 
-use lodestar_features::{match_descriptors, FeatureError, Features, MatchOptions};
+use lodestar_features::{
+    match_descriptors, DescriptorFamily, FeatureError, Features, MatchOptions,
+};
 use lodestar_geometry::{PinholeCamera, PosePrior};
 use nalgebra::{Vector2, Vector3};
+use opencv::prelude::*;
 
 use crate::database::{Area, MapDatabase};
 
@@ -117,4 +130,191 @@ pub fn match_frame(
             }
         })
         .collect())
+}
+
+/// The search radius of guided matching for `prior`, px: three standard
+/// deviations of where a landmark can appear (position over the shortest
+/// range, plus attitude), plus `slack` for keypoint localisation.
+pub fn guided_radius(
+    camera: &PinholeCamera,
+    prior: &PosePrior,
+    highest_ground: f64,
+    slack: f64,
+) -> f64 {
+    let range = (prior.pose.centre.z - highest_ground).max(1.0);
+    let c = &prior.centre_covariance;
+    let sigma_pos = c[(0, 0)].max(c[(1, 1)]).max(c[(2, 2)]).max(0.0).sqrt();
+    let f = camera.fx.max(camera.fy);
+    3.0 * f * (sigma_pos / range + prior.attitude_sigma) + slack
+}
+
+#[inline]
+fn hamming(a: &[u8], b: &[u8]) -> u32 {
+    let mut d = 0;
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        let x = u64::from_le_bytes(x.try_into().expect("8 bytes"));
+        let y = u64::from_le_bytes(y.try_into().expect("8 bytes"));
+        d += (x ^ y).count_ones();
+    }
+    for (x, y) in ra.iter().zip(rb) {
+        d += (x ^ y).count_ones();
+    }
+    d
+}
+
+#[inline]
+fn l2(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum::<f32>()
+        .sqrt()
+}
+
+/// Matches `features` to the landmarks the prior predicts near each of them
+/// (see the module doc): ratio test among those candidates and, with
+/// `options.descriptors.mutual`, the landmark's own best feature must be the
+/// same. `heights` is the terrain's lowest and highest height.
+pub fn match_frame_guided(
+    map: &MapDatabase,
+    features: &Features,
+    camera: &PinholeCamera,
+    size: (usize, usize),
+    prior: &PosePrior,
+    heights: (f64, f64),
+    options: &FrameMatchOptions,
+) -> Result<Vec<Correspondence>, FeatureError> {
+    if features.family != map.family() {
+        return Err(FeatureError::FamilyMismatch {
+            query: features.family,
+            train: map.family(),
+        });
+    }
+    let Some(area) = footprint(camera, size, Some(prior), heights) else {
+        return match_frame(map, features, None, options);
+    };
+    let radius = guided_radius(camera, prior, heights.1, 8.0);
+    let (w, h) = (size.0 as f64, size.1 as f64);
+    // Landmarks of the footprint at their predicted pixels, bucketed in cells of `radius`.
+    let cell = radius.max(8.0);
+    let (gx, gy) = (
+        ((w + 2.0 * radius) / cell).ceil() as usize + 1,
+        ((h + 2.0 * radius) / cell).ceil() as usize + 1,
+    );
+    let cell_of = |p: &Vector2<f64>| {
+        let cx = ((p.x + radius) / cell).floor() as isize;
+        let cy = ((p.y + radius) / cell).floor() as isize;
+        (cx, cy)
+    };
+    let mut predicted: Vec<(usize, Vector2<f64>)> = Vec::new();
+    for i in map.candidates(&area) {
+        if let Some(c) = camera.project(&prior.pose, &map.landmarks[i].position) {
+            if c.x > -radius && c.y > -radius && c.x < w + radius && c.y < h + radius {
+                predicted.push((i, c));
+            }
+        }
+    }
+    let mut starts = vec![0usize; gx * gy + 1];
+    for (_, c) in &predicted {
+        let (cx, cy) = cell_of(c);
+        starts[cy as usize * gx + cx as usize + 1] += 1;
+    }
+    for k in 1..starts.len() {
+        starts[k] += starts[k - 1];
+    }
+    let mut fill = starts.clone();
+    let mut bucketed = vec![0usize; predicted.len()];
+    for (k, (_, c)) in predicted.iter().enumerate() {
+        let (cx, cy) = cell_of(c);
+        let slot = &mut fill[cy as usize * gx + cx as usize];
+        bucketed[*slot] = k;
+        *slot += 1;
+    }
+
+    let family = map.family();
+    let bytes = family.bytes();
+    let frame_bytes = features.descriptors.data_bytes()?;
+    let map_floats: Vec<f32>;
+    let frame_floats: &[f32];
+    let use_floats = family == DescriptorFamily::Sift;
+    if use_floats {
+        map_floats = map
+            .descriptors
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+            .collect();
+        frame_floats = features.descriptors.data_typed::<f32>()?;
+    } else {
+        map_floats = Vec::new();
+        frame_floats = &[];
+    }
+    let distance = |feature: usize, landmark: usize| -> f32 {
+        if use_floats {
+            l2(
+                &frame_floats[feature * 128..(feature + 1) * 128],
+                &map_floats[landmark * 128..(landmark + 1) * 128],
+            )
+        } else {
+            hamming(
+                &frame_bytes[feature * bytes..(feature + 1) * bytes],
+                &map.descriptors[landmark * bytes..(landmark + 1) * bytes],
+            ) as f32
+        }
+    };
+
+    let r2 = radius * radius;
+    // Per feature: best and second best; per predicted landmark: best feature.
+    let mut best_feature_of: Vec<(f32, usize)> = vec![(f32::INFINITY, usize::MAX); predicted.len()];
+    let mut per_feature: Vec<(f32, f32, usize)> =
+        vec![(f32::INFINITY, f32::INFINITY, usize::MAX); features.len()];
+    for (fi, p) in features.points.iter().enumerate() {
+        let (cx, cy) = cell_of(p);
+        for yy in (cy - 1).max(0)..=(cy + 1).min(gy as isize - 1) {
+            for xx in (cx - 1).max(0)..=(cx + 1).min(gx as isize - 1) {
+                let c = yy as usize * gx + xx as usize;
+                for &k in &bucketed[starts[c]..starts[c + 1]] {
+                    let (landmark, at) = predicted[k];
+                    if (at - p).norm_squared() > r2 {
+                        continue;
+                    }
+                    let d = distance(fi, landmark);
+                    let entry = &mut per_feature[fi];
+                    if d < entry.0 {
+                        *entry = (d, entry.0, k);
+                    } else if d < entry.1 {
+                        entry.1 = d;
+                    }
+                    if d < best_feature_of[k].0 {
+                        best_feature_of[k] = (d, fi);
+                    }
+                }
+            }
+        }
+    }
+    let ratio = options.descriptors.ratio;
+    let mut out = Vec::new();
+    for (fi, &(d1, d2, k)) in per_feature.iter().enumerate() {
+        // d1 >= ratio * d2 fails the ratio test (an infinite d2, a lone candidate, passes).
+        if k == usize::MAX || d1 >= ratio * d2 {
+            continue;
+        }
+        if options.descriptors.mutual && best_feature_of[k].1 != fi {
+            continue;
+        }
+        let index = predicted[k].0;
+        out.push(Correspondence {
+            pixel: features.points[fi],
+            landmark: map.landmarks[index].position,
+            landmark_index: index,
+            distance: d1,
+            ratio: if d2.is_finite() && d2 > 0.0 {
+                d1 / d2
+            } else {
+                0.0
+            },
+        });
+    }
+    Ok(out)
 }

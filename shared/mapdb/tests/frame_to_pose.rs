@@ -14,7 +14,7 @@
 
 use lodestar_features::{Detector, DetectorKind};
 use lodestar_geometry::{estimate_pose, CameraPose, PinholeCamera, PoseOptions, PosePrior};
-use lodestar_mapdb::{footprint, match_frame, Area, BuildOptions, FrameMatchOptions, MapDatabase};
+use lodestar_mapdb::{match_frame_guided, Area, BuildOptions, FrameMatchOptions, MapDatabase};
 use lodestar_render::FrameRenderer;
 use lodestar_synthetic::{normal3, rng_for};
 use lodestar_world::generate::{generate_world, terrain_height, WorldSpec};
@@ -76,11 +76,13 @@ fn rendered_frames_give_fixes_at_the_nominal_altitude() {
             attitude_sigma: 3f64.to_radians(),
             pixel_sigma: 1.5,
         };
-        let area = footprint(&camera, (640, 480), Some(&prior), heights);
-        let corr = match_frame(
+        let corr = match_frame_guided(
             &map,
             &features,
-            area.as_ref(),
+            &camera,
+            (640, 480),
+            &prior,
+            heights,
             &FrameMatchOptions::default(),
         )
         .unwrap();

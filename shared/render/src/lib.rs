@@ -60,8 +60,11 @@ pub struct FrameRenderer<'w> {
     height: usize,
     blocks: Vec<Block>,
     blocks_x: usize,
-    blocks_y: usize,
     top: f64,
+    bottom: f64,
+    threads: usize,
+    /// Height-model post coordinates to camera-raster pixel-centre coordinates: scale, offset u, offset v.
+    post_to_camera: (f64, f64, f64),
 }
 
 /// Height bound and slope bound of one block of posts.
@@ -71,10 +74,195 @@ struct Block {
     slope: f64,
 }
 
+/// Rays marched together by `render`.
+const LANES: usize = 4;
+
+/// What one marching step found.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Step {
+    Continue,
+    Hit,
+    Miss,
+}
+
+/// What all rays of a frame share: the camera centre in post coordinates
+/// and the height they start descending from.
+struct Origin {
+    u0: f64,
+    v0: f64,
+    z: f64,
+    start: f64,
+    inv_pixel: f64,
+}
+
+/// One ray being marched through the height model, in post coordinates.
+#[derive(Clone, Copy)]
+struct Ray {
+    origin_z: f64,
+    dz: f64,
+    u0: f64,
+    v0: f64,
+    du: f64,
+    dv: f64,
+    inv_du: f64,
+    inv_dv: f64,
+    /// 1 when the ray moves towards higher u (v), else 0: which block edge it leaves by.
+    edge_u: usize,
+    edge_v: usize,
+    descent: f64,
+    horizontal: f64,
+    t: f64,
+    steps: usize,
+    done: bool,
+}
+
+impl Ray {
+    /// A ray from `o` along `d` (any length: the march is invariant to the
+    /// scale of `d`), starting where it descends through `o.start`.
+    #[inline]
+    fn new(o: &Origin, d: &Vector3<f64>) -> Self {
+        let (du, dv) = (d.x * o.inv_pixel, -d.y * o.inv_pixel);
+        // Reciprocals, so that no step divides by the direction; a huge finite
+        // value for a zero component keeps 0 * inv finite.
+        let inv = |x: f64| if x != 0.0 { 1.0 / x } else { 1e300 };
+        Self {
+            origin_z: o.z,
+            dz: d.z,
+            u0: o.u0,
+            v0: o.v0,
+            du,
+            dv,
+            inv_du: inv(du),
+            inv_dv: inv(dv),
+            edge_u: usize::from(du >= 0.0),
+            edge_v: usize::from(dv >= 0.0),
+            descent: (-d.z).max(0.0),
+            horizontal: (d.x * d.x + d.y * d.y).sqrt(),
+            t: if o.z > o.start && d.z < 0.0 {
+                (o.z - o.start) / -d.z
+            } else {
+                0.0
+            },
+            steps: 0,
+            done: d.z >= 0.0 && o.z >= o.start,
+        }
+    }
+
+    /// Post coordinates of the current point.
+    #[inline]
+    fn post(&self) -> (f64, f64) {
+        (self.u0 + self.t * self.du, self.v0 + self.t * self.dv)
+    }
+
+    /// The first crossing of the terrain between `lo` (above) and `hi` (below).
+    fn bisect(&self, r: &FrameRenderer<'_>, mut lo: f64, mut hi: f64) -> f64 {
+        for _ in 0..30 {
+            let mid = 0.5 * (lo + hi);
+            let (u, v) = (self.u0 + mid * self.du, self.v0 + mid * self.dv);
+            if self.origin_z + mid * self.dz - r.height_at(u, v) > 0.0 {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+            if (hi - lo) * self.descent.max(1e-3) < 0.5 * HIT_TOLERANCE {
+                break;
+            }
+        }
+        0.5 * (lo + hi)
+    }
+
+    /// One step of the march (see the crate doc).
+    #[inline(always)]
+    fn step(&mut self, r: &FrameRenderer<'_>) -> Step {
+        if self.done {
+            return Step::Miss;
+        }
+        self.steps += 1;
+        let dem = &r.world.dem;
+        let (width, data) = (dem.width, &dem.data[..]);
+        let (u, v) = (self.u0 + self.t * self.du, self.v0 + self.t * self.dv);
+        if !(u >= 0.0 && v >= 0.0 && u < (dem.width - 1) as f64 && v < (dem.height - 1) as f64)
+            || self.steps > MAX_STEPS
+        {
+            return Step::Miss;
+        }
+        let (c, row) = (u as usize, v as usize);
+        let (bx, by) = (c / BLOCK, row / BLOCK);
+        let block = r.blocks[by * r.blocks_x + bx];
+        // Where the ray leaves this block (branch-free: the edge is fixed per ray).
+        let exit_u = (((bx + self.edge_u) * BLOCK) as f64 - u) * self.inv_du;
+        let exit_v = (((by + self.edge_v) * BLOCK) as f64 - v) * self.inv_dv;
+        let t_exit = self.t + exit_u.min(exit_v).max(0.0);
+        let eps = 1e-6;
+        let z = self.origin_z + self.t * self.dz;
+        let z_lowest = z + (t_exit - self.t).min(1e12) * self.dz.min(0.0);
+        if z_lowest > block.max + HIT_TOLERANCE {
+            self.t = t_exit + eps; // over the whole block without touching it
+            return Step::Continue;
+        }
+        // Bilinear height at (u, v), inline: this is the hot loop.
+        let (fu, fv) = (u - c as f64, v - row as f64);
+        let i = row * width + c;
+        let (a, b) = (data[i] as f64, data[i + 1] as f64);
+        let (e, f) = (data[i + width] as f64, data[i + width + 1] as f64);
+        let top = a + (b - a) * fu;
+        let ground = top + (e + (f - e) * fu - top) * fv;
+        let gap = z - ground;
+        if gap < 0.0 && self.steps == 1 {
+            return Step::Miss; // the camera is under the terrain
+        }
+        if gap < HIT_TOLERANCE {
+            return Step::Hit;
+        }
+        let rate = self.descent + block.slope * self.horizontal;
+        let safe = if rate > 0.0 {
+            gap / rate
+        } else {
+            f64::INFINITY
+        };
+        // Close to the ground, a Newton step on the exact bilinear patch
+        // finishes in one or two steps where the safe step would take several.
+        // It may overshoot only into the patch the ray already stands on, so
+        // if it lands below ground the hit is bracketed and bisected.
+        if gap < NEWTON_GAP {
+            let dh = ((b - a) + (a - b - e + f) * fv) * self.du
+                + ((e - a) + (a - b - e + f) * fu) * self.dv;
+            let closing = self.descent + dh;
+            if closing > 0.0 {
+                let t_new = self.t + gap / closing;
+                let (un, vn) = (self.u0 + t_new * self.du, self.v0 + t_new * self.dv);
+                if un as usize == c && vn as usize == row {
+                    let g = self.origin_z + t_new * self.dz - r.height_at(un, vn);
+                    if g.abs() < HIT_TOLERANCE {
+                        self.t = t_new;
+                        return Step::Hit;
+                    }
+                    if g < 0.0 {
+                        self.t = self.bisect(r, self.t, t_new);
+                        return Step::Hit;
+                    }
+                    self.t = t_new.max(self.t + safe);
+                    return Step::Continue;
+                }
+            }
+        }
+        self.t = (self.t + safe).min(t_exit + eps);
+        if self.t.is_finite() {
+            Step::Continue
+        } else {
+            Step::Miss
+        }
+    }
+}
+
+/// Below this gap (m) the march finishes with Newton steps.
+const NEWTON_GAP: f64 = 2.0;
+
 /// Posts per block side.
 const BLOCK: usize = 16;
-/// Rays stop within this height of the terrain, m.
-const HIT_TOLERANCE: f64 = 0.01;
+/// Rays stop within this height of the terrain, m (5 cm: a hundredth of a
+/// pixel at the nominal altitude).
+const HIT_TOLERANCE: f64 = 0.05;
 /// A ray that needs more steps than this is called a miss (grazing rays).
 const MAX_STEPS: usize = 400;
 
@@ -107,7 +295,7 @@ impl<'w> FrameRenderer<'w> {
                 blocks.push(Block { max, slope });
             }
         }
-        let (_, top) = world.height_range();
+        let (bottom, top) = world.height_range();
         Self {
             world,
             camera,
@@ -115,9 +303,26 @@ impl<'w> FrameRenderer<'w> {
             height,
             blocks,
             blocks_x,
-            blocks_y,
             top: top + 1.0,
+            bottom,
+            threads: 1,
+            post_to_camera: {
+                let (d, c) = (&dem.geo, &world.camera.geo);
+                let k = d.pixel / c.pixel;
+                // Same CRS point: (u + 0.5) d.pixel + d.origin_e = (x + 0.5) c.pixel + c.origin_e.
+                (
+                    k,
+                    (d.origin_e - c.origin_e) / c.pixel + 0.5 * k - 0.5,
+                    (c.origin_n - d.origin_n) / c.pixel + 0.5 * k - 0.5,
+                )
+            },
         }
+    }
+
+    /// Renders with `threads` threads (rows split between them); 1 by default.
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.threads = threads.max(1);
+        self
     }
 
     /// The camera.
@@ -138,76 +343,118 @@ impl<'w> FrameRenderer<'w> {
     }
 
     fn cast_ray(&self, origin: &Vector3<f64>, d: &Vector3<f64>) -> (Option<Vector3<f64>>, usize) {
-        if d.z >= 0.0 && origin.z >= self.top {
-            return (None, 0);
+        let mut ray = Ray::new(&self.origin(origin, self.top), d);
+        loop {
+            match ray.step(self) {
+                Step::Continue => {}
+                Step::Hit => return (Some(origin + d * ray.t), ray.steps),
+                Step::Miss => return (None, ray.steps),
+            }
         }
+    }
+
+    /// The frame's shared ray origin.
+    fn origin(&self, centre: &Vector3<f64>, start: f64) -> Origin {
         let dem = &self.world.dem;
-        let pixel = dem.geo.pixel;
-        let (oe, on) = self.world.to_crs(origin.x, origin.y);
-        // Ray in post coordinates: post (c, r) sits at (c, r).
-        let (u0, v0) = (
-            (oe - dem.geo.origin_e) / pixel - 0.5,
-            (dem.geo.origin_n - on) / pixel - 0.5,
+        let (e, n) = self.world.to_crs(centre.x, centre.y);
+        Origin {
+            u0: (e - dem.geo.origin_e) / dem.geo.pixel - 0.5,
+            v0: (dem.geo.origin_n - n) / dem.geo.pixel - 0.5,
+            z: centre.z,
+            start,
+            inv_pixel: 1.0 / dem.geo.pixel,
+        }
+    }
+
+    /// The camera-side orthophoto, bilinear, at height-model post coordinates.
+    #[inline]
+    fn camera_at_post(&self, u: f64, v: f64) -> Option<u8> {
+        let cam = &self.world.camera;
+        let (x, y) = (
+            u * self.post_to_camera.0 + self.post_to_camera.1,
+            v * self.post_to_camera.0 + self.post_to_camera.2,
         );
-        let (du, dv) = (d.x / pixel, -d.y / pixel);
-        let horizontal = d.x.hypot(d.y);
-        let mut t = if origin.z > self.top {
-            (origin.z - self.top) / -d.z
-        } else {
-            0.0
-        };
-        let eps = 1e-6 * pixel;
-        for step in 1..=MAX_STEPS {
-            let (u, v) = (u0 + t * du, v0 + t * dv);
-            if !(u >= 0.0 && v >= 0.0)
-                || u >= (dem.width - 1) as f64
-                || v >= (dem.height - 1) as f64
-            {
-                return (None, step);
+        if !(x >= 0.0 && y >= 0.0) {
+            return None;
+        }
+        let (c, r) = (x as usize, y as usize);
+        if c + 1 >= cam.width || r + 1 >= cam.height {
+            return None;
+        }
+        let (fx, fy) = (x - c as f64, y - r as f64);
+        let i = r * cam.width + c;
+        let (a, b) = (cam.data[i] as f64, cam.data[i + 1] as f64);
+        let (e, f) = (
+            cam.data[i + cam.width] as f64,
+            cam.data[i + cam.width + 1] as f64,
+        );
+        let top = a + (b - a) * fx;
+        Some((top + (e + (f - e) * fx - top) * fy + 0.5) as u8)
+    }
+
+    /// Bilinear height at post coordinates `(u, v)` inside the model.
+    #[inline]
+    fn height_at(&self, u: f64, v: f64) -> f64 {
+        let dem = &self.world.dem;
+        let (c, r) = (u as usize, v as usize);
+        let (fu, fv) = (u - c as f64, v - r as f64);
+        let i = r * dem.width + c;
+        let (a, b) = (dem.data[i] as f64, dem.data[i + 1] as f64);
+        let (e, f) = (
+            dem.data[i + dem.width] as f64,
+            dem.data[i + dem.width + 1] as f64,
+        );
+        let top = a + (b - a) * fu;
+        top + (e + (f - e) * fu - top) * fv
+    }
+
+    /// The highest terrain any ray of the frame can meet: the highest block
+    /// under the frame's footprint between the top and the bottom of the
+    /// terrain (the footprint at any height is the quadrilateral of the corner
+    /// rays, so their bounding box holds every ray). Rays start there instead
+    /// of at the world's highest point, which saves the steps over empty blocks.
+    fn frame_top(&self, pose: &CameraPose) -> f64 {
+        let dem = &self.world.dem;
+        let (w, h) = ((self.width - 1) as f64, (self.height - 1) as f64);
+        let bottom = self.bottom;
+        let (mut u0, mut v0, mut u1, mut v1) = (
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        );
+        for (x, y) in [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)] {
+            let d = pose.rotation.transpose() * self.camera.back_project(&Vector2::new(x, y));
+            if d.z >= 0.0 || pose.centre.z <= self.top {
+                return self.top;
             }
-            let (bx, by) = ((u as usize) / BLOCK, (v as usize) / BLOCK);
-            let block =
-                self.blocks[by.min(self.blocks_y - 1) * self.blocks_x + bx.min(self.blocks_x - 1)];
-            // Where the ray leaves this block.
-            let exit = |pos: f64, dir: f64, b: usize| -> f64 {
-                if dir > 0.0 {
-                    (((b + 1) * BLOCK) as f64 - pos) / dir
-                } else if dir < 0.0 {
-                    ((b * BLOCK) as f64 - pos) / dir
-                } else {
-                    f64::INFINITY
-                }
-            };
-            let t_exit = t + exit(u, du, bx).min(exit(v, dv, by)).max(0.0);
-            let z = origin.z + t * d.z;
-            let z_lowest = z + (t_exit - t).min(1e12) * d.z.min(0.0);
-            if z_lowest > block.max + HIT_TOLERANCE {
-                t = t_exit + eps; // over the whole block without touching it
-                continue;
-            }
-            let p = origin + d * t;
-            let Some(ground) = self.world.height(p.x, p.y) else {
-                return (None, step);
-            };
-            let gap = p.z - ground;
-            if gap < 0.0 && step == 1 {
-                return (None, step); // the camera is under the terrain
-            }
-            if gap < HIT_TOLERANCE {
-                return (Some(p), step);
-            }
-            let rate = (-d.z).max(0.0) + block.slope * horizontal;
-            let safe = if rate > 0.0 {
-                gap / rate
-            } else {
-                f64::INFINITY
-            };
-            t = (t + safe).min(t_exit + eps);
-            if !t.is_finite() {
-                return (None, step);
+            for z in [self.top, bottom] {
+                let p = pose.centre + d * ((z - pose.centre.z) / d.z);
+                let (e, n) = self.world.to_crs(p.x, p.y);
+                let (u, v) = (
+                    (e - dem.geo.origin_e) / dem.geo.pixel - 0.5,
+                    (dem.geo.origin_n - n) / dem.geo.pixel - 0.5,
+                );
+                u0 = u0.min(u);
+                v0 = v0.min(v);
+                u1 = u1.max(u);
+                v1 = v1.max(v);
             }
         }
-        (None, MAX_STEPS)
+        let blocks_y = self.blocks.len() / self.blocks_x;
+        let clamp_block = |v: f64, n: usize| ((v.max(0.0) as usize) / BLOCK).min(n - 1);
+        let (bx0, bx1) = (
+            clamp_block(u0, self.blocks_x),
+            clamp_block(u1 + 1.0, self.blocks_x),
+        );
+        let (by0, by1) = (clamp_block(v0, blocks_y), clamp_block(v1 + 1.0, blocks_y));
+        let mut top = f64::NEG_INFINITY;
+        for by in by0..=by1 {
+            for bx in bx0..=bx1 {
+                top = top.max(self.blocks[by * self.blocks_x + bx].max);
+            }
+        }
+        (top + 1.0).min(self.top)
     }
 
     /// True when the world point `r` (on or near the terrain) is seen from
@@ -240,28 +487,91 @@ impl<'w> FrameRenderer<'w> {
                 height: self.height,
             });
         }
+        let start = self.frame_top(pose);
+        if self.threads == 1 {
+            return Ok(self.render_rows(pose, start, 0, out));
+        }
+        let rows_per = self.height.div_ceil(self.threads);
+        let mut total = RenderStats::default();
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = out
+                .chunks_mut(rows_per * self.width)
+                .enumerate()
+                .map(|(k, part)| {
+                    scope.spawn(move || self.render_rows(pose, start, k * rows_per, part))
+                })
+                .collect();
+            for h in handles {
+                let s = h.join().expect("render thread");
+                total.hits += s.hits;
+                total.misses += s.misses;
+                total.steps += s.steps;
+            }
+        });
+        Ok(total)
+    }
+
+    /// Renders the rows from `first_row` into `out` (whole rows).
+    fn render_rows(
+        &self,
+        pose: &CameraPose,
+        start: f64,
+        first_row: usize,
+        out: &mut [u8],
+    ) -> RenderStats {
         let mut stats = RenderStats::default();
         let at = pose.rotation.transpose();
-        for (row, line) in out.chunks_exact_mut(self.width).enumerate() {
-            for (col, px) in line.iter_mut().enumerate() {
-                let ray = at
-                    * self
-                        .camera
-                        .back_project(&Vector2::new(col as f64, row as f64));
-                let (hit, steps) = self.cast_ray(&pose.centre, &ray.normalize());
-                stats.steps += steps;
-                *px = match hit.and_then(|p| self.world.camera_value(p.x, p.y)) {
-                    Some(v) => {
-                        stats.hits += 1;
-                        v.round().clamp(0.0, 255.0) as u8
+        let origin = self.origin(&pose.centre, start);
+        // Ray directions are linear in the pixel: d = at (K⁻¹ [col; row; 1]), so
+        // a row starts at one direction and adds a constant per column.
+        let step_col = at.column(0) / self.camera.fx;
+        // March LANES rays of a row together: each ray's steps form a chain of
+        // dependent loads and arithmetic, and interleaving independent chains
+        // lets the processor overlap them.
+        for (k, line) in out.chunks_exact_mut(self.width).enumerate() {
+            let row = first_row + k;
+            let row_start = at * self.camera.back_project(&Vector2::new(0.0, row as f64));
+            for (chunk, pixels) in line.chunks_mut(LANES).enumerate() {
+                let mut rays: [Ray; LANES] = std::array::from_fn(|k| {
+                    Ray::new(
+                        &origin,
+                        &(row_start + step_col * ((chunk * LANES + k) as f64)),
+                    )
+                });
+                let mut outcome = [Step::Continue; LANES];
+                let mut pending = pixels.len();
+                while pending > 0 {
+                    for k in 0..pixels.len() {
+                        if outcome[k] == Step::Continue {
+                            outcome[k] = rays[k].step(self);
+                            if outcome[k] != Step::Continue {
+                                pending -= 1;
+                            }
+                        }
                     }
-                    None => {
-                        stats.misses += 1;
-                        0
-                    }
-                };
+                }
+                for k in 0..pixels.len() {
+                    stats.steps += rays[k].steps;
+                    let value = match outcome[k] {
+                        Step::Hit => {
+                            let (u, v) = rays[k].post();
+                            self.camera_at_post(u, v)
+                        }
+                        _ => None,
+                    };
+                    pixels[k] = match value {
+                        Some(v) => {
+                            stats.hits += 1;
+                            v
+                        }
+                        None => {
+                            stats.misses += 1;
+                            0
+                        }
+                    };
+                }
             }
         }
-        Ok(stats)
+        stats
     }
 }

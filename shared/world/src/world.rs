@@ -213,6 +213,105 @@ impl World {
         Ok(())
     }
 
+    /// A world from two orthophotos of the same grid (any numeric type, e.g.
+    /// raw satellite counts) over flat terrain at `height` metres. Each
+    /// orthophoto is stretched to 8 bits between its own 1st and 99th
+    /// percentile of valid values; 0 is no-data and stays 0. The local origin
+    /// is the orthophotos' south-west corner.
+    pub fn from_orthophotos(
+        template: &Raster<f32>,
+        camera: &Raster<f32>,
+        height: f64,
+        description: &str,
+    ) -> Result<Self, WorldError> {
+        if template.geo != camera.geo
+            || template.width != camera.width
+            || template.height != camera.height
+        {
+            return Err(WorldError::ExtentMismatch {
+                reason: format!(
+                    "the orthophotos are on different grids: {}x{} at {:?} and {}x{} at {:?}",
+                    template.width,
+                    template.height,
+                    template.geo,
+                    camera.width,
+                    camera.height,
+                    camera.geo
+                ),
+            });
+        }
+        if !crate::io::same_crs(&template.crs_wkt, &camera.crs_wkt) {
+            return Err(WorldError::ExtentMismatch {
+                reason: "the orthophotos use different coordinate reference systems".into(),
+            });
+        }
+        let stretch = |r: &Raster<f32>| -> Raster<u8> {
+            let mut valid: Vec<f32> = r
+                .data
+                .iter()
+                .copied()
+                .filter(|v| *v > 0.0 && v.is_finite())
+                .collect();
+            valid.sort_by(f32::total_cmp);
+            let q = |p: f64| {
+                valid
+                    .get(((valid.len().max(1) - 1) as f64 * p) as usize)
+                    .copied()
+                    .unwrap_or(0.0) as f64
+            };
+            let (lo, hi) = (q(0.01), q(0.99).max(q(0.01) + 1.0));
+            let data = r
+                .data
+                .iter()
+                .map(|&v| {
+                    if v > 0.0 {
+                        (1.0 + 254.0 * ((v as f64 - lo) / (hi - lo)))
+                            .round()
+                            .clamp(1.0, 255.0) as u8
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            Raster {
+                width: r.width,
+                height: r.height,
+                data,
+                geo: r.geo,
+                crs_wkt: r.crs_wkt.clone(),
+            }
+        };
+        // Flat height model at 10 pixels per post, one post beyond every edge.
+        let post = template.geo.pixel * 10.0;
+        let (w, h) = (template.width / 10 + 3, template.height / 10 + 3);
+        let dem = Raster {
+            width: w,
+            height: h,
+            data: vec![height as f32; w * h],
+            geo: crate::raster::GeoTransform {
+                origin_e: template.geo.origin_e - post,
+                origin_n: template.geo.origin_n + post,
+                pixel: post,
+            },
+            crs_wkt: template.crs_wkt.clone(),
+        };
+        let south = template.geo.origin_n - template.height as f64 * template.geo.pixel;
+        Ok(Self {
+            manifest: WorldManifest {
+                version: 1,
+                local_origin: [template.geo.origin_e, south],
+                dem: "dem.tif".into(),
+                template: "template.tif".into(),
+                camera: "camera.tif".into(),
+                seed: None,
+                description: description.into(),
+            },
+            dem,
+            template: stretch(template),
+            camera: stretch(camera),
+        })
+    }
+
     /// Writes the rasters and `world.json` into `dir`.
     pub fn save(&self, dir: &Path) -> Result<(), WorldError> {
         std::fs::create_dir_all(dir).map_err(|e| WorldError::Manifest {
