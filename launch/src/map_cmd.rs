@@ -113,7 +113,7 @@ pub fn run(args: &MapArgs) -> Result<()> {
             let map = MapDatabase::build(&world, &areas, &options, &|done, _| {
                 bar.set_position(done as u64)
             })?;
-            bar.finish();
+            bar.finish_and_clear();
             if let Some(dir) = out.parent() {
                 std::fs::create_dir_all(dir)?;
             }

@@ -8,7 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use lodestar_geometry::{CameraPose, PinholeCamera};
 use lodestar_render::FrameRenderer;
 use lodestar_world::generate::{generate_world, WorldSpec};
-use lodestar_world::World;
+use lodestar_world::{read_geotiff, World};
 use nalgebra::Vector3;
 
 /// `lodestar world ...`
@@ -31,6 +31,25 @@ enum WorldCommand {
         /// Pixel size, m.
         #[arg(long, default_value_t = 2.0)]
         pixel: f64,
+        /// Local extent `x0,y0,x1,y1`, m (default: 12 km around the default route).
+        #[arg(long)]
+        extent: Option<String>,
+    },
+    /// Make a world from your own GeoTIFFs: two orthophotos of the same grid
+    /// (any numeric type; stretched to 8 bits) and a height model or a flat height.
+    Import {
+        /// The map-side orthophoto.
+        #[arg(long)]
+        template: PathBuf,
+        /// The camera-side orthophoto.
+        #[arg(long)]
+        camera: PathBuf,
+        /// Flat terrain at this height, m (when there is no height model).
+        #[arg(long, default_value_t = 0.0)]
+        flat_height: f64,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Write a PNG with the template patch, the camera-side patch and the frame
     /// rendered from a nadir camera over local (x, y).
@@ -56,12 +75,30 @@ enum WorldCommand {
 /// Runs the command.
 pub fn run(args: &WorldArgs) -> Result<()> {
     match &args.command {
-        WorldCommand::Generate { seed, out, pixel } => {
-            let spec = WorldSpec {
+        WorldCommand::Generate {
+            seed,
+            out,
+            pixel,
+            extent,
+        } => {
+            let mut spec = WorldSpec {
                 seed: *seed,
                 pixel: *pixel,
                 ..Default::default()
             };
+            if let Some(text) = extent {
+                let v: Vec<f64> = text
+                    .split(',')
+                    .map(|f| f.trim().parse::<f64>())
+                    .collect::<Result<_, _>>()
+                    .with_context(|| format!("--extent '{text}': expected x0,y0,x1,y1"))?;
+                match v[..] {
+                    [x0, y0, x1, y1] if x1 > x0 && y1 > y0 => spec.extent = (x0, y0, x1, y1),
+                    _ => anyhow::bail!(
+                        "--extent '{text}': expected x0,y0,x1,y1 with x0 < x1 and y0 < y1"
+                    ),
+                }
+            }
             let bar = ProgressBar::new(5).with_style(
                 ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg}")
                     .expect("template")
@@ -76,11 +113,37 @@ pub fn run(args: &WorldArgs) -> Result<()> {
                 .save(out)
                 .with_context(|| format!("writing the world to {}", out.display()))?;
             bar.set_position(5);
-            bar.finish_with_message(format!(
-                "{} in {}",
+            bar.finish_and_clear();
+            let (lo, hi) = world.height_range();
+            eprintln!(
+                "{}, heights {lo:.0} to {hi:.0} m, in {}",
                 world.manifest.description,
                 out.display()
-            ));
+            );
+            Ok(())
+        }
+        WorldCommand::Import {
+            template,
+            camera,
+            flat_height,
+            out,
+        } => {
+            let t = read_geotiff::<f32>(template)?;
+            let c = read_geotiff::<f32>(camera)?;
+            let description = format!(
+                "imported: {} (map), {} (camera), flat at {flat_height} m",
+                template.display(),
+                camera.display()
+            );
+            let world = World::from_orthophotos(&t, &c, *flat_height, &description)?;
+            world
+                .save(out)
+                .with_context(|| format!("writing the world to {}", out.display()))?;
+            let (x0, y0, x1, y1) = world.local_extent();
+            eprintln!(
+                "wrote {} (local extent {x0:.0},{y0:.0} to {x1:.0},{y1:.0} m)",
+                out.display()
+            );
             Ok(())
         }
         WorldCommand::Preview {

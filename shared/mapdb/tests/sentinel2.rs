@@ -6,11 +6,11 @@
 //! them the test says so and passes.
 //!
 //! Held at what was measured (2026-12-13, SIFT map at 200 features per km²,
-//! 30 frames 5000 m up, 9 m per pixel): 29 of 30 frames gave a fix within
-//! 100 m (11 ground pixels), median error 23.1 m (2.6 px; at this altitude
-//! 0.25 degree of tilt error is 22 m). The test requires 27 of 30 and a
-//! median under 30 m. ORB over the same pass: 19 of 30, median 38.6 m
-//! (reported by the frame benchmark).
+//! 30 frames 5000 m up, 9 m per pixel, both images stretched to 8 bits with
+//! clouds left out of the percentiles): 30 of 30 frames gave a fix within
+//! 100 m (11 ground pixels), median error 22.8 m (2.5 px; at this altitude
+//! 0.25 degree of tilt error is 22 m). The test requires 28 of 30 and a
+//! median under 30 m. ORB over the same pass: 28 of 30, median 26.4 m.
 
 use std::path::PathBuf;
 
@@ -129,7 +129,7 @@ fn a_pass_across_the_sentinel2_area() {
             kind.name(),
             map.landmarks.len()
         );
-        assert!(fixes >= 27, "{fixes}/{frames} fixes");
+        assert!(fixes >= 28, "{fixes}/{frames} fixes");
         assert!(median < 30.0, "median error {median:.1} m");
     }
 }

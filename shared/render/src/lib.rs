@@ -3,11 +3,12 @@
 //!
 //! Each pixel's ray `d = Aᵀ K⁻¹ [u; v; 1]` is marched with steps that can
 //! never pass the first intersection. The height model is cut into blocks
-//! of 16 x 16 posts, each with its highest height and a bound `s` on its
-//! slope (the largest height difference between neighbouring posts over
-//! their spacing, times √2 for bilinear interpolation). A ray above a
-//! block's highest point crosses the block in one step; inside, a ray at
-//! height `g` above the ground cannot meet it within `g / (|d_z| + s |d_xy|)`
+//! of 16 x 16 posts, each with its highest height and bounds `s_x`, `s_y` on
+//! its slope along x and y (the largest height difference between
+//! neighbouring posts along that axis over their spacing: a bilinear patch's
+//! partial derivatives never exceed its edges'). A ray above a block's
+//! highest point crosses the block in one step; inside, a ray at height `g`
+//! above the ground cannot meet it within `g / (|d_z| + s_x |d_x| + s_y |d_y|)`
 //! (sphere tracing for height fields), and never steps past the block's edge,
 //! where another bound applies. The first hit is the one returned, so
 //! occlusion is exact, and a cliff slows only the rays that pass it. About
@@ -67,11 +68,12 @@ pub struct FrameRenderer<'w> {
     post_to_camera: (f64, f64, f64),
 }
 
-/// Height bound and slope bound of one block of posts.
+/// Height bound and slope bounds (along x and y) of one block of posts.
 #[derive(Clone, Copy, Debug)]
 struct Block {
     max: f64,
-    slope: f64,
+    slope_x: f64,
+    slope_y: f64,
 }
 
 /// Rays marched together by `render`.
@@ -110,7 +112,8 @@ struct Ray {
     edge_u: usize,
     edge_v: usize,
     descent: f64,
-    horizontal: f64,
+    abs_dx: f64,
+    abs_dy: f64,
     t: f64,
     steps: usize,
     done: bool,
@@ -137,7 +140,8 @@ impl Ray {
             edge_u: usize::from(du >= 0.0),
             edge_v: usize::from(dv >= 0.0),
             descent: (-d.z).max(0.0),
-            horizontal: (d.x * d.x + d.y * d.y).sqrt(),
+            abs_dx: d.x.abs(),
+            abs_dy: d.y.abs(),
             t: if o.z > o.start && d.z < 0.0 {
                 (o.z - o.start) / -d.z
             } else {
@@ -214,7 +218,7 @@ impl Ray {
         if gap < HIT_TOLERANCE {
             return Step::Hit;
         }
-        let rate = self.descent + block.slope * self.horizontal;
+        let rate = self.descent + block.slope_x * self.abs_dx + block.slope_y * self.abs_dy;
         let safe = if rate > 0.0 {
             gap / rate
         } else {
@@ -278,21 +282,27 @@ impl<'w> FrameRenderer<'w> {
                 // Bilinear values inside the block use posts up to one past it.
                 let (c0, c1) = (bx * BLOCK, ((bx + 1) * BLOCK).min(dem.width - 1));
                 let (r0, r1) = (by * BLOCK, ((by + 1) * BLOCK).min(dem.height - 1));
-                let (mut max, mut diff) = (f64::NEG_INFINITY, 0f64);
+                let (mut max, mut diff_x, mut diff_y) = (f64::NEG_INFINITY, 0f64, 0f64);
                 for r in r0..=r1 {
                     for c in c0..=c1 {
                         let h = dem.at(c, r) as f64;
                         max = max.max(h);
                         if c < c1 {
-                            diff = diff.max((dem.at(c + 1, r) as f64 - h).abs());
+                            diff_x = diff_x.max((dem.at(c + 1, r) as f64 - h).abs());
                         }
                         if r < r1 {
-                            diff = diff.max((dem.at(c, r + 1) as f64 - h).abs());
+                            diff_y = diff_y.max((dem.at(c, r + 1) as f64 - h).abs());
                         }
                     }
                 }
-                let slope = diff / dem.geo.pixel * std::f64::consts::SQRT_2 * 1.01;
-                blocks.push(Block { max, slope });
+                // 1% over the bound for rounding.
+                let (slope_x, slope_y) =
+                    (diff_x / dem.geo.pixel * 1.01, diff_y / dem.geo.pixel * 1.01);
+                blocks.push(Block {
+                    max,
+                    slope_x,
+                    slope_y,
+                });
             }
         }
         let (bottom, top) = world.height_range();

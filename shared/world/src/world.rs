@@ -216,7 +216,8 @@ impl World {
     /// A world from two orthophotos of the same grid (any numeric type, e.g.
     /// raw satellite counts) over flat terrain at `height` metres. Each
     /// orthophoto is stretched to 8 bits between its own 1st and 99th
-    /// percentile of valid values; 0 is no-data and stays 0. The local origin
+    /// percentile of valid ground values (clouds left out, see below); 0 is
+    /// no-data and stays 0. The local origin
     /// is the orthophotos' south-west corner.
     pub fn from_orthophotos(
         template: &Raster<f32>,
@@ -253,13 +254,23 @@ impl World {
                 .filter(|v| *v > 0.0 && v.is_finite())
                 .collect();
             valid.sort_by(f32::total_cmp);
-            let q = |p: f64| {
-                valid
-                    .get(((valid.len().max(1) - 1) as f64 * p) as usize)
+            let q = |v: &[f32], p: f64| {
+                v.get(((v.len().max(1) - 1) as f64 * p) as usize)
                     .copied()
                     .unwrap_or(0.0) as f64
             };
-            let (lo, hi) = (q(0.01), q(0.99).max(q(0.01) + 1.0));
+            // Clouds are outliers to the ground's brightness: leave out values
+            // beyond the median plus 8 robust standard deviations (MAD) before
+            // taking the 99th percentile, or the ground loses its contrast.
+            let median = q(&valid, 0.5);
+            let mut deviations: Vec<f32> = valid
+                .iter()
+                .map(|v| (*v as f64 - median).abs() as f32)
+                .collect();
+            deviations.sort_by(f32::total_cmp);
+            let cutoff = median + 8.0 * 1.4826 * q(&deviations, 0.5);
+            let ground = &valid[..valid.partition_point(|v| (*v as f64) <= cutoff)];
+            let (lo, hi) = (q(ground, 0.01), q(ground, 0.99).max(q(ground, 0.01) + 1.0));
             let data = r
                 .data
                 .iter()
