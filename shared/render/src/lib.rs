@@ -379,43 +379,18 @@ impl<'w> FrameRenderer<'w> {
     /// The camera-side orthophoto, bilinear, at height-model post coordinates.
     #[inline]
     fn camera_at_post(&self, u: f64, v: f64) -> Option<u8> {
-        let cam = &self.world.camera;
-        let (x, y) = (
-            u * self.post_to_camera.0 + self.post_to_camera.1,
-            v * self.post_to_camera.0 + self.post_to_camera.2,
-        );
-        if !(x >= 0.0 && y >= 0.0) {
-            return None;
-        }
-        let (c, r) = (x as usize, y as usize);
-        if c + 1 >= cam.width || r + 1 >= cam.height {
-            return None;
-        }
-        let (fx, fy) = (x - c as f64, y - r as f64);
-        let i = r * cam.width + c;
-        let (a, b) = (cam.data[i] as f64, cam.data[i + 1] as f64);
-        let (e, f) = (
-            cam.data[i + cam.width] as f64,
-            cam.data[i + cam.width + 1] as f64,
-        );
-        let top = a + (b - a) * fx;
-        Some((top + (e + (f - e) * fx - top) * fy + 0.5) as u8)
+        let (k, du, dv) = self.post_to_camera;
+        let value = self.world.camera.sample_centres(u * k + du, v * k + dv)?;
+        Some((value + 0.5) as u8)
     }
 
     /// Bilinear height at post coordinates `(u, v)` inside the model.
     #[inline]
     fn height_at(&self, u: f64, v: f64) -> f64 {
-        let dem = &self.world.dem;
-        let (c, r) = (u as usize, v as usize);
-        let (fu, fv) = (u - c as f64, v - r as f64);
-        let i = r * dem.width + c;
-        let (a, b) = (dem.data[i] as f64, dem.data[i + 1] as f64);
-        let (e, f) = (
-            dem.data[i + dem.width] as f64,
-            dem.data[i + dem.width + 1] as f64,
-        );
-        let top = a + (b - a) * fu;
-        top + (e + (f - e) * fu - top) * fv
+        self.world
+            .dem
+            .sample_centres(u, v)
+            .unwrap_or(f64::NEG_INFINITY)
     }
 
     /// The highest terrain any ray of the frame can meet: the highest block

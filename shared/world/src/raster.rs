@@ -82,23 +82,29 @@ impl<T: Copy + Into<f64>> Raster<T> {
     #[inline]
     pub fn sample(&self, e: f64, n: f64) -> Option<f64> {
         let (c, r) = self.to_pixel(e, n);
-        let (x, y) = (c - 0.5, r - 0.5);
-        if !(x >= 0.0 && y >= 0.0) {
+        self.sample_centres(c - 0.5, r - 0.5)
+    }
+
+    /// Bilinear interpolation at `(u, v)` in centre coordinates (pixel
+    /// `(col, row)`'s centre is at `(col, row)`); `None` outside.
+    #[inline]
+    pub fn sample_centres(&self, u: f64, v: f64) -> Option<f64> {
+        if !(u >= 0.0 && v >= 0.0) {
             return None;
         }
-        let (x0, y0) = (x as usize, y as usize);
-        if x0 + 1 >= self.width || y0 + 1 >= self.height {
+        let (c, r) = (u as usize, v as usize);
+        if c + 1 >= self.width || r + 1 >= self.height {
             return None;
         }
-        let (fx, fy) = (x - x0 as f64, y - y0 as f64);
-        let i = y0 * self.width + x0;
+        let (fx, fy) = (u - c as f64, v - r as f64);
+        let i = r * self.width + c;
         let (a, b) = (self.data[i].into(), self.data[i + 1].into());
-        let (c, d) = (
+        let (d, e) = (
             self.data[i + self.width].into(),
             self.data[i + self.width + 1].into(),
         );
         let top = a + (b - a) * fx;
-        let bottom = c + (d - c) * fx;
+        let bottom = d + (e - d) * fx;
         Some(top + (bottom - top) * fy)
     }
 
