@@ -182,6 +182,7 @@ fn depths_on_plane<const I: usize, const J: usize, const K: usize>(
 }
 
 /// Gauss-Newton on `λ_i² + λ_j² - 2 b_ij λ_i λ_j = a_ij` (sec. 3.5).
+#[inline(always)]
 fn refine_depths(mut l: Vector3<f64>, a: [f64; 3], b: [f64; 3]) -> Vector3<f64> {
     let [a12, a13, a23] = a;
     let [b12, b13, b23] = b;
@@ -233,7 +234,7 @@ fn solve3(m: &Matrix3<f64>, r: &Vector3<f64>) -> Option<Vector3<f64>> {
 }
 
 /// `D1 = a23 M12 - a12 M23` and `D2 = a23 M13 - a13 M23` (eq. 5).
-#[inline]
+#[inline(always)]
 fn homogeneous_conics(
     [a12, a13, a23]: [f64; 3],
     [b12, b13, b23]: [f64; 3],
@@ -257,7 +258,7 @@ fn homogeneous_conics(
 /// zero pattern of eq. 5 (`D1[0][2] = 0`, `D2[0][1] = 0`). For a symmetric
 /// `[[p, q, r], [q, s, t], [r, t, u]]` the determinant is
 /// `p s u + 2 q r t - p t² - s r² - u q²`; each entry is linear in γ.
-#[inline]
+#[inline(always)]
 fn degeneracy_cubic(d1: &Matrix3<f64>, d2: &Matrix3<f64>) -> [f64; 4] {
     let (p1, q1, s1, t1, u1) = (d1[(0, 0)], d1[(0, 1)], d1[(1, 1)], d1[(1, 2)], d1[(2, 2)]);
     let (p2, r2, s2, t2, u2) = (d2[(0, 0)], d2[(0, 2)], d2[(1, 1)], d2[(1, 2)], d2[(2, 2)]);
@@ -300,6 +301,7 @@ fn trace_of_product(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
 }
 
 /// The largest real root of `c3 x³ + c2 x² + c1 x + c0`, polished by Newton.
+#[inline(always)]
 fn largest_real_cubic_root(c3: f64, c2: f64, c1: f64, c0: f64) -> Option<f64> {
     let scale = c3.abs().max(c2.abs()).max(c1.abs()).max(c0.abs());
     if !(scale > 0.0 && scale.is_finite()) {
@@ -336,9 +338,9 @@ fn largest_real_cubic_root(c3: f64, c2: f64, c1: f64, c0: f64) -> Option<f64> {
         };
         z - p * (1.0 / 3.0)
     };
-    // Newton polish on the original polynomial.
+    // One Newton step on the original polynomial polishes the closed form.
     let mut x = root;
-    for _ in 0..2 {
+    for _ in 0..1 {
         let f = ((c3 * x + c2) * x + c1) * x + c0;
         let df = (3.0 * c3 * x + 2.0 * c2) * x + c1;
         if df == 0.0 {
@@ -354,6 +356,7 @@ fn largest_real_cubic_root(c3: f64, c2: f64, c1: f64, c0: f64) -> Option<f64> {
 }
 
 /// Real roots of `a x² + b x + c`, numerically stable form.
+#[inline(always)]
 fn real_quadratic_roots(a: f64, b: f64, c: f64) -> [Option<f64>; 2] {
     if a == 0.0 {
         return if b != 0.0 {
@@ -377,6 +380,7 @@ fn real_quadratic_roots(a: f64, b: f64, c: f64) -> [Option<f64>; 2] {
 
 /// Eigen-decomposition of a symmetric rank-2 matrix (sec. 3.3): the two
 /// non-zero eigenvalues, `|sigma1| >= |sigma2|`, and their unit eigenvectors.
+#[inline(always)]
 fn eigen_known_zero(m: &Matrix3<f64>) -> Option<(Vector3<f64>, Vector3<f64>, f64, f64)> {
     let null = best_cross_of_rows(m)?;
     let trace = m.trace();
@@ -397,6 +401,7 @@ fn eigen_known_zero(m: &Matrix3<f64>) -> Option<(Vector3<f64>, Vector3<f64>, f64
 }
 
 /// The unit null vector of a rank-2 matrix: the longest cross product of two rows.
+#[inline(always)]
 fn best_cross_of_rows(m: &Matrix3<f64>) -> Option<Vector3<f64>> {
     let r0 = m.row(0).transpose();
     let r1 = m.row(1).transpose();
