@@ -81,14 +81,9 @@ pub fn solve(
     };
     let d0 = d1 + d2 * gamma;
 
-    let Some((e1, e2, sigma1, sigma2)) = eigen_known_zero(&d0) else {
+    let Some(planes) = degenerate_conic_planes(&d0) else {
         return 0;
     };
-    let ratio = -sigma2 / sigma1;
-    if ratio.is_nan() || ratio < 0.0 {
-        return 0;
-    }
-    let s = ratio.sqrt();
 
     // Our choice: the ratio quadratic comes from the conic that D0 does not
     // dominate. For |γ| > 1, D0 ≈ γ D2 and the plane nearly satisfies D2 already.
@@ -98,7 +93,7 @@ pub fn solve(
     let mut count = 0;
     for plane_sign in [1.0, -1.0] {
         // Planes of the degenerate conic: (e1 ∓ s e2)·Λ = 0 (sec. 3.3).
-        let n = e1 - e2 * (plane_sign * s);
+        let n = planes.e1 - planes.e2 * (plane_sign * planes.s);
         // Our choice: eliminate the depth with the largest plane coefficient.
         // (Constant indices per case let the compiler keep everything in registers.)
         let abc = ([a12, a13, a23], [b12, b13, b23]);
@@ -378,31 +373,53 @@ fn real_quadratic_roots(a: f64, b: f64, c: f64) -> [Option<f64>; 2] {
     [Some(q * q * inv), Some(a * c * inv)]
 }
 
-/// Eigen-decomposition of a symmetric rank-2 matrix (sec. 3.3): the two
-/// non-zero eigenvalues, `|sigma1| >= |sigma2|`, and their unit eigenvectors.
+/// The two planes of a degenerate conic `D0` (sec. 3.3): `(e1 ∓ s e2)·Λ = 0`.
+struct ConicPlanes {
+    e1: Vector3<f64>,
+    e2: Vector3<f64>,
+    s: f64,
+}
+
+/// Splits a symmetric rank-2 matrix into its two planes. With eigenpairs
+/// `(σ1, ê1)`, `(σ2, ê2)`, `|σ1| >= |σ2|`, and the known zero eigenvalue,
+/// `Λᵀ D0 Λ = σ1 (ê1·Λ)² + σ2 (ê2·Λ)²`, so the planes are
+/// `(ê1 ∓ sqrt(-σ2/σ1) ê2)·Λ = 0`. The eigenvectors are left unnormalised:
+/// `e1` is a cross product of rows of `D0 - σ1 I`, `null` one of rows of
+/// `D0`, `e2 = null × e1` has length `|null| |e1|`, and only the planes'
+/// directions matter, so `ê1 - s ê2 ∝ e1 - (s / |null|) e2`: one square
+/// root and one division instead of three of each on the critical path.
 #[inline(always)]
-fn eigen_known_zero(m: &Matrix3<f64>) -> Option<(Vector3<f64>, Vector3<f64>, f64, f64)> {
-    let null = best_cross_of_rows(m)?;
+fn degenerate_conic_planes(m: &Matrix3<f64>) -> Option<ConicPlanes> {
+    let (null, null_sq) = best_cross_of_rows(m)?;
     let trace = m.trace();
     let minors = m[(0, 0)] * m[(1, 1)] - m[(0, 1)] * m[(0, 1)] + m[(0, 0)] * m[(2, 2)]
         - m[(0, 2)] * m[(0, 2)]
         + m[(1, 1)] * m[(2, 2)]
         - m[(1, 2)] * m[(1, 2)];
-    // λ² - trace λ + minors = 0.
+    // λ² - trace λ + minors = 0, σ1 the root of larger magnitude, σ2 = minors / σ1.
     let disc = (0.25 * trace * trace - minors).max(0.0).sqrt();
     let sigma1 = 0.5 * trace + if trace >= 0.0 { disc } else { -disc };
     if sigma1 == 0.0 {
         return None;
     }
-    let sigma2 = minors / sigma1;
-    let e1 = best_cross_of_rows(&(m - Matrix3::identity() * sigma1))?;
+    let (e1, _) = best_cross_of_rows(&(m - Matrix3::identity() * sigma1))?;
     let e2 = null.cross(&e1);
-    Some((e1, e2, sigma1, sigma2))
+    // -σ2/σ1 = -minors/σ1², and the scale of e2 folded in: s / |null|.
+    let ratio = -minors / (sigma1 * sigma1 * null_sq);
+    if ratio.is_nan() || ratio < 0.0 {
+        return None;
+    }
+    Some(ConicPlanes {
+        e1,
+        e2,
+        s: ratio.sqrt(),
+    })
 }
 
-/// The unit null vector of a rank-2 matrix: the longest cross product of two rows.
+/// The null vector of a rank-2 matrix, unnormalised: the longest cross
+/// product of two rows, with its squared length.
 #[inline(always)]
-fn best_cross_of_rows(m: &Matrix3<f64>) -> Option<Vector3<f64>> {
+fn best_cross_of_rows(m: &Matrix3<f64>) -> Option<(Vector3<f64>, f64)> {
     let r0 = m.row(0).transpose();
     let r1 = m.row(1).transpose();
     let r2 = m.row(2).transpose();
@@ -414,7 +431,7 @@ fn best_cross_of_rows(m: &Matrix3<f64>) -> Option<Vector3<f64>> {
             (best, best_sq) = (c, sq);
         }
     }
-    (best_sq > 0.0 && best_sq.is_finite()).then(|| best * (1.0 / best_sq.sqrt()))
+    (best_sq > 0.0 && best_sq.is_finite()).then_some((best, best_sq))
 }
 
 #[cfg(test)]
