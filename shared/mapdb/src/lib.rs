@@ -29,7 +29,8 @@ pub mod matching;
 pub use database::{Area, BuildOptions, Landmark, MapDatabase};
 pub use file::MapFileError;
 pub use matching::{
-    footprint, guided_radius, match_frame, match_frame_guided, Correspondence, FrameMatchOptions,
+    footprint, frame_correspondences, guided_radius, match_frame, match_frame_guided,
+    pixels_and_points, Correspondence, FrameMatchOptions, FrameMatches,
 };
 
 use lodestar_world::World;

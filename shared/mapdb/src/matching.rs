@@ -11,7 +11,7 @@
 //! [`match_frame`] searches the whole map (or an area) by brute force.
 
 use lodestar_features::{
-    match_descriptors, DescriptorFamily, FeatureError, Features, MatchOptions,
+    match_descriptors, DescriptorFamily, Detector, FeatureError, Features, MatchOptions,
 };
 use lodestar_geometry::{PinholeCamera, PosePrior};
 use nalgebra::{Vector2, Vector3};
@@ -317,4 +317,48 @@ pub fn match_frame_guided(
         });
     }
     Ok(out)
+}
+
+/// Pixels and landmark positions of correspondences, as the pose estimator takes them.
+pub fn pixels_and_points(
+    correspondences: &[Correspondence],
+) -> (Vec<Vector2<f64>>, Vec<Vector3<f64>>) {
+    correspondences
+        .iter()
+        .map(|c| (c.pixel, c.landmark))
+        .unzip()
+}
+
+/// A frame's correspondences and how many features it had.
+#[derive(Clone, Debug)]
+pub struct FrameMatches {
+    /// Feature points detected in the frame.
+    pub features: usize,
+    /// Their matches to the map.
+    pub correspondences: Vec<Correspondence>,
+}
+
+/// The features stage's work on one frame: detect the frame's features,
+/// then match them to the map, guided by the prior when there is one
+/// ([`match_frame_guided`]), over the whole map otherwise ([`match_frame`]).
+#[allow(clippy::too_many_arguments)]
+pub fn frame_correspondences(
+    detector: &mut Detector,
+    map: &MapDatabase,
+    camera: &PinholeCamera,
+    frame: &[u8],
+    size: (usize, usize),
+    prior: Option<&PosePrior>,
+    heights: (f64, f64),
+    options: &FrameMatchOptions,
+) -> Result<FrameMatches, FeatureError> {
+    let features = detector.detect(frame, size.0, size.1)?;
+    let correspondences = match prior {
+        Some(prior) => match_frame_guided(map, &features, camera, size, prior, heights, options)?,
+        None => match_frame(map, &features, None, options)?,
+    };
+    Ok(FrameMatches {
+        features: features.len(),
+        correspondences,
+    })
 }

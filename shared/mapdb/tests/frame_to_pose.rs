@@ -14,7 +14,9 @@
 
 use lodestar_features::{Detector, DetectorKind};
 use lodestar_geometry::{estimate_pose, CameraPose, PinholeCamera, PoseOptions, PosePrior};
-use lodestar_mapdb::{match_frame_guided, Area, BuildOptions, FrameMatchOptions, MapDatabase};
+use lodestar_mapdb::{
+    frame_correspondences, pixels_and_points, Area, BuildOptions, FrameMatchOptions, MapDatabase,
+};
 use lodestar_render::FrameRenderer;
 use lodestar_synthetic::{normal3, rng_for};
 use lodestar_world::generate::{generate_world, terrain_height, WorldSpec};
@@ -67,7 +69,6 @@ fn rendered_frames_give_fixes_at_the_nominal_altitude() {
         let tilt = Rotation3::new(normal3(&mut rng) * 2f64.to_radians()).into_inner();
         let truth = CameraPose::new(tilt * nadir.rotation, nadir.centre);
         renderer.render(&truth, &mut frame).unwrap();
-        let features = detector.detect(&frame, 640, 480).unwrap();
         // The filter's prediction: 20 m off per axis, attitude known to 3 degrees.
         let prior = PosePrior {
             pose: CameraPose::new(truth.rotation, truth.centre + normal3(&mut rng) * 20.0),
@@ -76,18 +77,18 @@ fn rendered_frames_give_fixes_at_the_nominal_altitude() {
             attitude_sigma: 3f64.to_radians(),
             pixel_sigma: 1.5,
         };
-        let corr = match_frame_guided(
+        let found = frame_correspondences(
+            &mut detector,
             &map,
-            &features,
             &camera,
+            &frame,
             (640, 480),
-            &prior,
+            Some(&prior),
             heights,
             &FrameMatchOptions::default(),
         )
         .unwrap();
-        let pixels: Vec<_> = corr.iter().map(|c| c.pixel).collect();
-        let points: Vec<_> = corr.iter().map(|c| c.landmark).collect();
+        let (pixels, points) = pixels_and_points(&found.correspondences);
         if let Ok(fix) = estimate_pose(&camera, &pixels, &points, &PoseOptions::default(), None) {
             let e = fix.pose.centre_distance_to(&truth);
             let a = fix.pose.rotation_angle_to(&truth).to_degrees();

@@ -16,7 +16,9 @@ use std::path::PathBuf;
 
 use lodestar_features::{Detector, DetectorKind};
 use lodestar_geometry::{estimate_pose, CameraPose, PinholeCamera, PoseOptions, PosePrior};
-use lodestar_mapdb::{match_frame_guided, Area, BuildOptions, FrameMatchOptions, MapDatabase};
+use lodestar_mapdb::{
+    frame_correspondences, pixels_and_points, Area, BuildOptions, FrameMatchOptions, MapDatabase,
+};
 use lodestar_render::FrameRenderer;
 use lodestar_synthetic::{normal3, rng_for};
 use lodestar_world::{read_geotiff, World};
@@ -79,7 +81,6 @@ fn a_pass_across_the_sentinel2_area() {
             let centre = start + (end - start) * (k as f64 / (frames - 1) as f64);
             let truth = CameraPose::looking_down(centre, heading);
             renderer.render(&truth, &mut frame).unwrap();
-            let features = detector.detect(&frame, 640, 480).unwrap();
             let prior = PosePrior {
                 pose: CameraPose::new(truth.rotation, truth.centre + normal3(&mut rng) * 50.0),
                 centre_covariance: Matrix3::identity() * 2500.0,
@@ -87,26 +88,26 @@ fn a_pass_across_the_sentinel2_area() {
                 attitude_sigma: 2f64.to_radians(),
                 pixel_sigma: 1.5,
             };
-            let corr = match_frame_guided(
+            let found = frame_correspondences(
+                &mut detector,
                 &map,
-                &features,
                 &camera,
+                &frame,
                 (640, 480),
-                &prior,
+                Some(&prior),
                 (50.0, 50.0),
                 &FrameMatchOptions::default(),
             )
             .unwrap();
-            let pixels: Vec<_> = corr.iter().map(|c| c.pixel).collect();
-            let points: Vec<_> = corr.iter().map(|c| c.landmark).collect();
+            let (pixels, points) = pixels_and_points(&found.correspondences);
             match estimate_pose(&camera, &pixels, &points, &PoseOptions::default(), None) {
                 Ok(fix) => {
                     let e = fix.pose.centre_distance_to(&truth);
                     println!(
                         "{} frame {k}: {} features, {} matches, {} inliers, error {e:.1} m",
                         kind.name(),
-                        features.len(),
-                        corr.len(),
+                        found.features,
+                        found.correspondences.len(),
                         fix.inliers.len()
                     );
                     if e < 100.0 {
@@ -117,8 +118,8 @@ fn a_pass_across_the_sentinel2_area() {
                 Err(err) => println!(
                     "{} frame {k}: {} features, {} matches: {err}",
                     kind.name(),
-                    features.len(),
-                    corr.len()
+                    found.features,
+                    found.correspondences.len()
                 ),
             }
         }
