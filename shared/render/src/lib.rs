@@ -393,14 +393,15 @@ impl<'w> FrameRenderer<'w> {
             .unwrap_or(f64::NEG_INFINITY)
     }
 
-    /// The highest terrain any ray of the frame can meet: the highest block
-    /// under the frame's footprint between the top and the bottom of the
-    /// terrain (the footprint at any height is the quadrilateral of the corner
-    /// rays, so their bounding box holds every ray). Rays start there instead
-    /// of at the world's highest point, which saves the steps over empty blocks.
-    fn frame_top(&self, pose: &CameraPose) -> f64 {
+    /// The highest terrain any ray through the image points `corners` (and
+    /// the convex hull between them) can meet: the highest block under the
+    /// footprint between the top and the bottom of the terrain. At any height
+    /// the rays' footprint is the polygon of the corner rays, so the bounding
+    /// box of the corners at the two heights holds every ray. Rays start there
+    /// instead of at the world's highest point, which saves the steps over
+    /// empty blocks; `render` asks it per image row, a thin strip.
+    fn top_under(&self, pose: &CameraPose, corners: &[(f64, f64)]) -> f64 {
         let dem = &self.world.dem;
-        let (w, h) = ((self.width - 1) as f64, (self.height - 1) as f64);
         let bottom = self.bottom;
         let (mut u0, mut v0, mut u1, mut v1) = (
             f64::INFINITY,
@@ -408,7 +409,7 @@ impl<'w> FrameRenderer<'w> {
             f64::NEG_INFINITY,
             f64::NEG_INFINITY,
         );
-        for (x, y) in [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)] {
+        for &(x, y) in corners {
             let d = pose.rotation.transpose() * self.camera.back_project(&Vector2::new(x, y));
             if d.z >= 0.0 || pose.centre.z <= self.top {
                 return self.top;
@@ -472,9 +473,8 @@ impl<'w> FrameRenderer<'w> {
                 height: self.height,
             });
         }
-        let start = self.frame_top(pose);
         if self.threads == 1 {
-            return Ok(self.render_rows(pose, start, 0, out));
+            return Ok(self.render_rows(pose, 0, out));
         }
         let rows_per = self.height.div_ceil(self.threads);
         let mut total = RenderStats::default();
@@ -482,9 +482,7 @@ impl<'w> FrameRenderer<'w> {
             let handles: Vec<_> = out
                 .chunks_mut(rows_per * self.width)
                 .enumerate()
-                .map(|(k, part)| {
-                    scope.spawn(move || self.render_rows(pose, start, k * rows_per, part))
-                })
+                .map(|(k, part)| scope.spawn(move || self.render_rows(pose, k * rows_per, part)))
                 .collect();
             for h in handles {
                 let s = h.join().expect("render thread");
@@ -497,16 +495,10 @@ impl<'w> FrameRenderer<'w> {
     }
 
     /// Renders the rows from `first_row` into `out` (whole rows).
-    fn render_rows(
-        &self,
-        pose: &CameraPose,
-        start: f64,
-        first_row: usize,
-        out: &mut [u8],
-    ) -> RenderStats {
+    fn render_rows(&self, pose: &CameraPose, first_row: usize, out: &mut [u8]) -> RenderStats {
         let mut stats = RenderStats::default();
         let at = pose.rotation.transpose();
-        let origin = self.origin(&pose.centre, start);
+        let last_col = (self.width - 1) as f64;
         // Ray directions are linear in the pixel: d = at (K⁻¹ [col; row; 1]), so
         // a row starts at one direction and adds a constant per column.
         let step_col = at.column(0) / self.camera.fx;
@@ -515,6 +507,8 @@ impl<'w> FrameRenderer<'w> {
         // lets the processor overlap them.
         for (k, line) in out.chunks_exact_mut(self.width).enumerate() {
             let row = first_row + k;
+            let start = self.top_under(pose, &[(0.0, row as f64), (last_col, row as f64)]);
+            let origin = self.origin(&pose.centre, start);
             let row_start = at * self.camera.back_project(&Vector2::new(0.0, row as f64));
             for (chunk, pixels) in line.chunks_mut(LANES).enumerate() {
                 let mut rays: [Ray; LANES] = std::array::from_fn(|k| {
