@@ -70,6 +70,13 @@ impl PosePrior {
         Ok(())
     }
 
+    /// `A (P~ + P_rr) Aᵀ`: the part of a camera-frame point's covariance that
+    /// is the same for every correspondence of a frame.
+    pub fn camera_frame_covariance(&self) -> Matrix3<f64> {
+        let a = &self.pose.rotation;
+        a * (self.centre_covariance + self.landmark_covariance) * a.transpose()
+    }
+
     /// Squared Mahalanobis distance of one correspondence from its predicted
     /// pixel; `None` when the landmark is behind the predicted camera.
     pub fn pixel_mahalanobis_sq(
@@ -78,14 +85,23 @@ impl PosePrior {
         pixel: &Vector2<f64>,
         point: &Vector3<f64>,
     ) -> Option<f64> {
-        let a = &self.pose.rotation;
+        self.mahalanobis_with(camera, &self.camera_frame_covariance(), pixel, point)
+    }
+
+    /// As [`Self::pixel_mahalanobis_sq`], with the shared covariance computed once per frame.
+    fn mahalanobis_with(
+        &self,
+        camera: &PinholeCamera,
+        shared: &Matrix3<f64>,
+        pixel: &Vector2<f64>,
+        point: &Vector3<f64>,
+    ) -> Option<f64> {
         let p = self.pose.to_camera(point);
         let predicted = camera.project_camera_point(&p)?;
         let jac = camera.projection_jacobian(&p);
         // Covariance of r': A (P~ + P_rr) Aᵀ plus the attitude term σ² [r']× [r']×ᵀ.
         let skew = p.cross_matrix();
-        let cov_r = a * (self.centre_covariance + self.landmark_covariance) * a.transpose()
-            + skew * skew.transpose() * (self.attitude_sigma * self.attitude_sigma);
+        let cov_r = shared + skew * skew.transpose() * (self.attitude_sigma * self.attitude_sigma);
         let s = jac * cov_r * jac.transpose()
             + Matrix2::identity() * (self.pixel_sigma * self.pixel_sigma);
         let e = pixel - predicted;
@@ -103,10 +119,11 @@ pub fn gate_correspondences(
     confidence: f64,
 ) -> Vec<usize> {
     let threshold = lodestar_stats::chi2_quantile(confidence, 2.0);
+    let shared = prior.camera_frame_covariance();
     (0..pixels.len())
         .filter(|&i| {
             prior
-                .pixel_mahalanobis_sq(camera, &pixels[i], &points[i])
+                .mahalanobis_with(camera, &shared, &pixels[i], &points[i])
                 .is_some_and(|d2| d2 <= threshold)
         })
         .collect()

@@ -236,27 +236,29 @@ pub fn match_frame_guided(
     let family = map.family();
     let bytes = family.bytes();
     let frame_bytes = features.descriptors.data_bytes()?;
-    let map_floats: Vec<f32>;
-    let frame_floats: &[f32];
     let use_floats = family == DescriptorFamily::Sift;
-    if use_floats {
-        map_floats = map
-            .descriptors
-            .chunks_exact(4)
+    // SIFT descriptors as floats, converted only for the predicted landmarks
+    // (row k belongs to predicted[k]), not for the whole map on every frame.
+    let (predicted_floats, frame_floats): (Vec<f32>, &[f32]) = if use_floats {
+        let floats = predicted
+            .iter()
+            .flat_map(|&(landmark, _)| {
+                map.descriptors[landmark * bytes..(landmark + 1) * bytes].chunks_exact(4)
+            })
             .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
             .collect();
-        frame_floats = features.descriptors.data_typed::<f32>()?;
+        (floats, features.descriptors.data_typed::<f32>()?)
     } else {
-        map_floats = Vec::new();
-        frame_floats = &[];
-    }
-    let distance = |feature: usize, landmark: usize| -> f32 {
+        (Vec::new(), &[])
+    };
+    let distance = |feature: usize, k: usize| -> f32 {
         if use_floats {
             l2(
                 &frame_floats[feature * 128..(feature + 1) * 128],
-                &map_floats[landmark * 128..(landmark + 1) * 128],
+                &predicted_floats[k * 128..(k + 1) * 128],
             )
         } else {
+            let landmark = predicted[k].0;
             hamming(
                 &frame_bytes[feature * bytes..(feature + 1) * bytes],
                 &map.descriptors[landmark * bytes..(landmark + 1) * bytes],
@@ -275,11 +277,10 @@ pub fn match_frame_guided(
             for xx in (cx - 1).max(0)..=(cx + 1).min(gx as isize - 1) {
                 let c = yy as usize * gx + xx as usize;
                 for &k in &bucketed[starts[c]..starts[c + 1]] {
-                    let (landmark, at) = predicted[k];
-                    if (at - p).norm_squared() > r2 {
+                    if (predicted[k].1 - p).norm_squared() > r2 {
                         continue;
                     }
-                    let d = distance(fi, landmark);
+                    let d = distance(fi, k);
                     let entry = &mut per_feature[fi];
                     if d < entry.0 {
                         *entry = (d, entry.0, k);
