@@ -5,6 +5,7 @@ mod correspondences_csv;
 mod demo;
 mod map_cmd;
 mod montecarlo_cmd;
+mod pipeline;
 mod pose_cmd;
 mod world_cmd;
 
@@ -31,6 +32,13 @@ enum Command {
     World(world_cmd::WorldArgs),
     /// The map database: build it from a world's template orthophoto.
     Map(map_cmd::MapArgs),
+    /// The whole pipeline: five stage processes over iceoryx2, watched,
+    /// evaluated, with report.json and plots.
+    Run(pipeline::run_cmd::RunArgs),
+    /// The live per-stage table of a running pipeline.
+    Stats(pipeline::stats_cmd::StatsArgs),
+    /// Replace one stage of a running pipeline with a new process (make before break).
+    Swap(pipeline::swap_cmd::SwapArgs),
 }
 
 fn main() {
@@ -41,6 +49,9 @@ fn main() {
         Command::Montecarlo(args) => montecarlo_cmd::run(&args),
         Command::World(args) => world_cmd::run(&args),
         Command::Map(args) => map_cmd::run(&args),
+        Command::Run(args) => pipeline::run_cmd::run(&args),
+        Command::Stats(args) => pipeline::stats_cmd::run(&args),
+        Command::Swap(args) => pipeline::swap_cmd::run(&args),
     };
     if let Err(err) = result {
         eprintln!("lodestar: error: {err:#}");

@@ -128,3 +128,23 @@ pub fn run(args: &MapArgs) -> Result<()> {
         }
     }
 }
+
+/// Builds the default ORB map of the world in `world` into `map` unless it is there already.
+pub fn ensure_default_map(world: &std::path::Path, map: &std::path::Path) -> Result<()> {
+    if map.exists() {
+        return Ok(());
+    }
+    eprintln!(
+        "lodestar: the map {} is missing; building the default ORB map",
+        map.display()
+    );
+    run(&MapArgs {
+        command: MapCommand::Build {
+            world: world.to_path_buf(),
+            out: map.to_path_buf(),
+            detector: DetectorKind::Orb,
+            areas: Vec::new(),
+            density: BuildOptions::default().features_per_km2,
+        },
+    })
+}

@@ -197,3 +197,22 @@ pub fn run(args: &WorldArgs) -> Result<()> {
         }
     }
 }
+
+/// Generates the default world (seed 1) into `dir` unless it is there already.
+pub fn ensure_default_world(dir: &std::path::Path) -> Result<()> {
+    if dir.join("world.json").exists() {
+        return Ok(());
+    }
+    eprintln!(
+        "lodestar: the world {} is missing; generating the default one",
+        dir.display()
+    );
+    run(&WorldArgs {
+        command: WorldCommand::Generate {
+            seed: 1,
+            out: dir.to_path_buf(),
+            pixel: 2.0,
+            extent: None,
+        },
+    })
+}

@@ -13,6 +13,10 @@ pub struct Bearing {
     pub phi: f64,
     /// Elevation `lambda`, rad (negative below the horizon).
     pub lambda: f64,
+    /// This bearing's own standard deviations of `tan phi` and `tan lambda`,
+    /// when the sensor knows them (a camera fix propagates its pixel and
+    /// attitude errors); `None` uses the filter's [`BearingNoise`].
+    pub tan_sigma: Option<[f64; 2]>,
 }
 
 impl Bearing {
@@ -23,6 +27,7 @@ impl Bearing {
             landmark: *landmark,
             phi: d.y.atan2(d.x),
             lambda: d.z.atan2(d.x.hypot(d.y)),
+            tan_sigma: None,
         }
     }
 
@@ -30,6 +35,9 @@ impl Bearing {
     pub fn is_finite(&self) -> bool {
         self.phi.is_finite()
             && self.lambda.is_finite()
+            && self
+                .tan_sigma
+                .is_none_or(|s| s.iter().all(|v| v.is_finite() && *v > 0.0))
             && self.landmark.iter().all(|v| v.is_finite())
     }
 }

@@ -91,10 +91,10 @@ impl Pkf {
             self.noise.landmark_sigma.y.powi(2),
             self.noise.landmark_sigma.z.powi(2),
         );
-        let (sphi2, slam2) = (
-            self.noise.tan_phi_sigma.powi(2),
-            self.noise.tan_lambda_sigma.powi(2),
-        );
+        let [sphi, slam] = b
+            .tan_sigma
+            .unwrap_or([self.noise.tan_phi_sigma, self.noise.tan_lambda_sigma]);
+        let (sphi2, slam2) = (sphi * sphi, slam * slam);
         let x = &prior.x;
         let p = &prior.p;
         // E[(X_i + ε_x - X)²] = (X_i - X~)² + P~xx + σ_x², and the same for Y.

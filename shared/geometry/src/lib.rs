@@ -18,6 +18,7 @@
 #![deny(missing_docs)]
 
 pub mod absolute_pose;
+pub mod bearings;
 pub mod camera;
 pub mod error;
 pub mod gate;
@@ -29,6 +30,7 @@ pub mod ransac;
 pub mod refine;
 
 pub use absolute_pose::{estimate_pose, PoseFix, PoseOptions};
+pub use bearings::{fix_bearings, tangent_sigmas, FixBearing};
 pub use camera::{azimuth_elevation, PinholeCamera};
 pub use error::PoseError;
 pub use gate::PosePrior;

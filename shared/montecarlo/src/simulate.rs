@@ -207,6 +207,7 @@ pub fn draw_bearings(s: &Scenario, truth: &Vector3<f64>, rng: &mut impl Rng) -> 
                 landmark: landmark_true - error,
                 phi: (d.y - e_phi * d.x).atan2(d.x),
                 lambda: (d.z - e_lambda * rho).atan2(rho),
+                tan_sigma: None,
             }
         })
         .collect()

@@ -329,6 +329,16 @@ impl<'w> FrameRenderer<'w> {
         }
     }
 
+    /// Frame width, px.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// Frame height, px.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
     /// Renders with `threads` threads (rows split between them); 1 by default.
     pub fn with_threads(mut self, threads: usize) -> Self {
         self.threads = threads.max(1);

@@ -1,0 +1,245 @@
+//! What the launcher sees of a run: the truth, the ticks, the fixes, the
+//! estimates and the commands, by tick; and the accuracy figures of the report.
+
+use std::collections::BTreeMap;
+
+use lodestar_messages::{Command, EstimateMsg, Fix, FixStatus, Tick, Truth};
+use nalgebra::{Matrix3, Vector3};
+use serde_json::{json, Value};
+
+/// One tick's figures.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct TickRecord {
+    /// True position and velocity.
+    pub truth: Option<[f64; 6]>,
+    /// Reference position.
+    pub reference: Option<[f64; 3]>,
+    /// Source's command deadline misses so far.
+    pub misses_so_far: u64,
+    /// A frame was captured.
+    pub has_frame: bool,
+    /// The fix's status and centre.
+    pub fix: Option<(u32, [f64; 3])>,
+    /// The fix's correspondences and inliers.
+    pub fix_counts: (u32, u32),
+    /// Standard deviations of the fix's centre, m.
+    pub fix_sigma: [f64; 3],
+    /// Estimated position and its covariance.
+    pub estimate: Option<([f64; 6], [[f64; 3]; 3])>,
+    /// A command went out for this tick.
+    pub commanded: bool,
+}
+
+/// Everything recorded, by tick.
+#[derive(Default)]
+pub struct Trace {
+    /// Per tick.
+    pub ticks: BTreeMap<u64, TickRecord>,
+    /// The newest truth.
+    pub last_truth: Option<Truth>,
+    /// The newest estimate.
+    pub last_estimate: Option<EstimateMsg>,
+    /// The newest command.
+    pub last_command: Option<Command>,
+    /// Newest tick of a matches message.
+    pub last_matches_tick: Option<u64>,
+    /// Newest tick of a fix.
+    pub last_fix_tick: Option<u64>,
+}
+
+fn newer(a: Option<u64>, b: u64) -> Option<u64> {
+    Some(a.map_or(b, |a| a.max(b)))
+}
+
+impl Trace {
+    /// Records a truth message.
+    pub fn truth(&mut self, t: &Truth) {
+        let r = self.ticks.entry(t.stamp.tick).or_default();
+        r.truth = Some(t.state);
+        r.reference = Some(t.reference);
+        r.misses_so_far = t.deadline_misses;
+        if self.last_truth.is_none_or(|l| t.stamp.tick >= l.stamp.tick) {
+            self.last_truth = Some(*t);
+        }
+    }
+
+    /// Records a tick message.
+    pub fn tick(&mut self, t: &Tick) {
+        self.ticks.entry(t.stamp.tick).or_default().has_frame = t.has_frame == 1;
+    }
+
+    /// Records a fix (the first one of its tick counts).
+    pub fn fix(&mut self, f: &Fix) {
+        let r = self.ticks.entry(f.stamp.tick).or_default();
+        if r.fix.is_none() {
+            r.fix = Some((f.status, f.centre));
+            r.fix_counts = (f.matches, f.inliers);
+            r.fix_sigma = std::array::from_fn(|i| f.centre_covariance[i][i].max(0.0).sqrt());
+        }
+        self.last_fix_tick = newer(self.last_fix_tick, f.stamp.tick);
+    }
+
+    /// Records an estimate.
+    pub fn estimate(&mut self, e: &EstimateMsg) {
+        let r = self.ticks.entry(e.stamp.tick).or_default();
+        let p = std::array::from_fn(|i| std::array::from_fn(|j| e.p[i][j]));
+        r.estimate = Some((e.x, p));
+        if self
+            .last_estimate
+            .is_none_or(|l| e.stamp.tick >= l.stamp.tick)
+        {
+            self.last_estimate = Some(*e);
+        }
+    }
+
+    /// Records a command.
+    pub fn command(&mut self, c: &Command) {
+        self.ticks.entry(c.stamp.tick).or_default().commanded = true;
+        if self
+            .last_command
+            .is_none_or(|l| c.stamp.tick >= l.stamp.tick)
+        {
+            self.last_command = Some(*c);
+        }
+    }
+
+    /// The newest tick of the flight seen.
+    pub fn current_tick(&self) -> u64 {
+        self.last_truth.map_or(0, |t| t.stamp.tick)
+    }
+
+    /// Frames captured in `[from, to]` that never produced a fix.
+    pub fn lost_frames(&self, from: u64, to: u64) -> u64 {
+        self.ticks
+            .range(from..=to)
+            .filter(|(_, r)| r.has_frame && r.fix.is_none())
+            .count() as u64
+    }
+
+    /// Command deadline misses of the source in `[from, to]`.
+    pub fn misses_between(&self, from: u64, to: u64) -> u64 {
+        let at = |k: u64| {
+            self.ticks
+                .range(..=k)
+                .next_back()
+                .map_or(0, |(_, r)| r.misses_so_far)
+        };
+        at(to).saturating_sub(at(from.saturating_sub(1)))
+    }
+
+    /// Writes `trace.csv`: per tick the truth, the reference, the estimate
+    /// with its position variances, and the fix.
+    pub fn write_csv(&self, path: &std::path::Path) -> std::io::Result<()> {
+        use std::fmt::Write as _;
+        let mut out = String::from(
+            "tick,x,y,z,vx,vy,vz,ref_x,ref_y,ref_z,est_x,est_y,est_z,est_vx,est_vy,est_vz,pxx,pyy,pzz,fix_status,fix_x,fix_y,fix_z,fix_sx,fix_sy,fix_sz,matches,inliers\n",
+        );
+        let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.4}"));
+        for (k, r) in &self.ticks {
+            let t = r.truth;
+            let e = r.estimate;
+            let f = r.fix;
+            let _ = writeln!(
+                out,
+                "{k},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{:.3},{:.3},{},{}",
+                opt(t.map(|t| t[0])), opt(t.map(|t| t[1])), opt(t.map(|t| t[2])),
+                opt(t.map(|t| t[3])), opt(t.map(|t| t[4])), opt(t.map(|t| t[5])),
+                opt(r.reference.map(|p| p[0])), opt(r.reference.map(|p| p[1])), opt(r.reference.map(|p| p[2])),
+                opt(e.map(|e| e.0[0])), opt(e.map(|e| e.0[1])), opt(e.map(|e| e.0[2])),
+                opt(e.map(|e| e.0[3])), opt(e.map(|e| e.0[4])), opt(e.map(|e| e.0[5])),
+                opt(e.map(|e| e.1[0][0])), opt(e.map(|e| e.1[1][1])), opt(e.map(|e| e.1[2][2])),
+                f.map_or(String::new(), |f| f.0.to_string()),
+                opt(f.map(|f| f.1[0])), opt(f.map(|f| f.1[1])), opt(f.map(|f| f.1[2])),
+                r.fix_sigma[0], r.fix_sigma[1], r.fix_sigma[2],
+                r.fix_counts.0, r.fix_counts.1,
+            );
+        }
+        std::fs::write(path, out)
+    }
+
+    /// Frames captured.
+    pub fn frames(&self) -> u64 {
+        self.ticks.values().filter(|r| r.has_frame).count() as u64
+    }
+
+    /// The report's `accuracy` block: errors of the estimate against the
+    /// truth over the whole flight and over the observation areas, tracking
+    /// error against the reference, ANEES (position NEES / 3) and fixes.
+    pub fn accuracy(&self, areas: &[[f64; 4]]) -> Value {
+        let (mut sq, mut n, mut sq_obs, mut n_obs, mut max_err) =
+            (0.0, 0usize, 0.0, 0usize, 0.0f64);
+        let (mut nees, mut n_nees) = (0.0, 0usize);
+        let (mut track_sq, mut n_track) = (0.0, 0usize);
+        let mut fixes = 0u64;
+        let mut fix_errors = Vec::new();
+        for r in self.ticks.values() {
+            if let Some((status, centre)) = r.fix {
+                if status == FixStatus::Ok as u32 {
+                    fixes += 1;
+                    if let Some(t) = r.truth {
+                        fix_errors
+                            .push((Vector3::from(centre) - Vector3::new(t[0], t[1], t[2])).norm());
+                    }
+                }
+            }
+            let Some(t) = r.truth else { continue };
+            let truth = Vector3::new(t[0], t[1], t[2]);
+            if let Some(reference) = r.reference {
+                track_sq += (truth - Vector3::from(reference)).norm_squared();
+                n_track += 1;
+            }
+            let Some((x, p)) = r.estimate else { continue };
+            let e = Vector3::new(x[0], x[1], x[2]) - truth;
+            sq += e.norm_squared();
+            n += 1;
+            max_err = max_err.max(e.norm());
+            let inside = areas
+                .iter()
+                .any(|a| truth.x >= a[0] && truth.x <= a[2] && truth.y >= a[1] && truth.y <= a[3]);
+            if inside {
+                sq_obs += e.norm_squared();
+                n_obs += 1;
+            }
+            let cov = Matrix3::from_fn(|i, j| p[i][j]);
+            if let Some(inv) = cov.try_inverse() {
+                let m = (e.transpose() * inv * e)[(0, 0)];
+                if m.is_finite() {
+                    nees += m;
+                    n_nees += 1;
+                }
+            }
+        }
+        let rms = |s: f64, n: usize| {
+            if n == 0 {
+                f64::NAN
+            } else {
+                (s / n as f64).sqrt()
+            }
+        };
+        fix_errors.sort_by(f64::total_cmp);
+        let median = fix_errors
+            .get(fix_errors.len() / 2)
+            .copied()
+            .unwrap_or(f64::NAN);
+        json!({
+            "position_rmse_m": finite(rms(sq, n)),
+            "position_rmse_observed_m": finite(rms(sq_obs, n_obs)),
+            "max_position_error_m": finite(max_err),
+            "tracking_rmse_m": finite(rms(track_sq, n_track)),
+            "anees": finite(if n_nees == 0 { f64::NAN } else { nees / n_nees as f64 / 3.0 }),
+            "fixes": fixes,
+            "estimated_ticks": n,
+            "observed_ticks": n_obs,
+            "fix_error_median_m": finite(median),
+        })
+    }
+}
+
+/// JSON has no NaN: a missing figure is `null`.
+pub fn finite(v: f64) -> Value {
+    if v.is_finite() {
+        json!(v)
+    } else {
+        Value::Null
+    }
+}

@@ -1,0 +1,462 @@
+//! The run's report: the stages' histogram files merged into `report.json`
+//! (DESIGN.md's contract, extended), the per-stage table, and the PNG plots.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use hdrhistogram::Histogram;
+use lodestar_messages::FixStatus;
+use lodestar_plots::{write_png, Panel, Series, Style};
+use lodestar_stage::metrics::{decode, StageRecord};
+use lodestar_stage::PipelineConfig;
+use nalgebra::Vector3;
+use serde_json::{json, Value};
+
+use super::evaluator::{finite, Trace};
+use super::run_cmd::StageEvent;
+use super::supervisor::STAGES;
+
+/// One stage's records merged over all its instances.
+pub struct MergedStage {
+    /// Records, one per instance.
+    pub records: Vec<StageRecord>,
+    /// Service time, ns.
+    pub service: Histogram<u64>,
+    /// Age at receipt, ns.
+    pub input_age: Histogram<u64>,
+    /// Age since capture at publish, ns.
+    pub since_capture: Histogram<u64>,
+}
+
+/// Reads `DIR/stages/*.json` and merges them by stage.
+pub fn merge(dir: &Path) -> Result<BTreeMap<String, MergedStage>> {
+    let mut out: BTreeMap<String, MergedStage> = BTreeMap::new();
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(_) => return Ok(out),
+    };
+    for entry in entries {
+        let path = entry?.path();
+        if path.extension().is_none_or(|e| e != "json") {
+            continue;
+        }
+        let r = StageRecord::read(&path)?;
+        let service = decode(&r.service_ns).with_context(|| path.display().to_string())?;
+        let input_age = decode(&r.input_age_ns).with_context(|| path.display().to_string())?;
+        let since = decode(&r.age_since_capture_ns).with_context(|| path.display().to_string())?;
+        match out.get_mut(&r.stage) {
+            Some(m) => {
+                m.service.add(&service)?;
+                m.input_age.add(&input_age)?;
+                m.since_capture.add(&since)?;
+                m.records.push(r);
+            }
+            None => {
+                out.insert(
+                    r.stage.clone(),
+                    MergedStage {
+                        records: vec![r],
+                        service,
+                        input_age,
+                        since_capture: since,
+                    },
+                );
+            }
+        }
+    }
+    Ok(out)
+}
+
+fn us(h: &Histogram<u64>, q: f64) -> f64 {
+    if h.is_empty() {
+        0.0
+    } else {
+        h.value_at_quantile(q) as f64 / 1e3
+    }
+}
+
+fn percentiles(h: &Histogram<u64>) -> Value {
+    json!({
+        "p50_us": us(h, 0.5), "p90_us": us(h, 0.9), "p99_us": us(h, 0.99),
+        "p999_us": us(h, 0.999), "max_us": h.max() as f64 / 1e3,
+    })
+}
+
+/// Builds `report.json`.
+pub fn build(
+    config: &PipelineConfig,
+    cores: &[usize],
+    trace: &Trace,
+    events: &[StageEvent],
+    wall_s: f64,
+) -> Result<Value> {
+    let merged = merge(&config.stages_dir())?;
+    let mut stages = serde_json::Map::new();
+    for name in STAGES {
+        let Some(m) = merged.get(name) else {
+            stages.insert(name.into(), json!({"count": 0, "missing": true}));
+            continue;
+        };
+        let sum = |f: &dyn Fn(&StageRecord) -> u64| m.records.iter().map(f).sum::<u64>();
+        let mut rejections = BTreeMap::new();
+        for r in &m.records {
+            for (k, v) in &r.rejections {
+                *rejections.entry(k.clone()).or_insert(0u64) += v;
+            }
+        }
+        let mut s = json!({
+            "count": sum(&|r| r.count),
+            "p50_us": us(&m.service, 0.5),
+            "p90_us": us(&m.service, 0.9),
+            "p99_us": us(&m.service, 0.99),
+            "p999_us": us(&m.service, 0.999),
+            "max_us": m.service.max() as f64 / 1e3,
+            "deadline_us": m.records[0].deadline_us,
+            "deadline_misses": sum(&|r| r.deadline_misses),
+            "dropped_inputs": sum(&|r| r.dropped_inputs),
+            "rejected_inputs": sum(&|r| r.rejected_inputs),
+            "input_age": percentiles(&m.input_age),
+            "age_since_capture": percentiles(&m.since_capture),
+            "instances": m.records.len(),
+            "rejections": rejections,
+            "extra": m.records.iter().map(|r| json!({"instance": r.instance, "figures": r.extra})).collect::<Vec<_>>(),
+        });
+        if name == "source" {
+            // The source's misses are the commands that were late for their tick.
+            s["deadline_misses"] = json!(sum(&|r| r
+                .extra
+                .get("command_deadline_misses")
+                .and_then(Value::as_u64)
+                .unwrap_or(0)));
+        }
+        stages.insert(name.into(), s);
+    }
+    let e2e = merged.get("control").map(|m| &m.since_capture);
+    let source_misses = stages["source"]["deadline_misses"].as_u64().unwrap_or(0);
+    let end_to_end = match e2e {
+        Some(h) => json!({
+            "count": h.len(),
+            "p50_us": us(h, 0.5), "p90_us": us(h, 0.9), "p99_us": us(h, 0.99),
+            "p999_us": us(h, 0.999), "max_us": h.max() as f64 / 1e3,
+            "deadline_misses": source_misses,
+            "deadline_us": config.tick_ns() / 1000,
+        }),
+        None => json!({"count": 0, "deadline_misses": source_misses}),
+    };
+    let frames = trace.frames();
+    let lost = trace.lost_frames(0, u64::MAX);
+    let mut by_status = BTreeMap::new();
+    for r in trace.ticks.values() {
+        if let Some((status, _)) = r.fix {
+            let name = match FixStatus::from_raw(status) {
+                Some(FixStatus::Ok) => "ok",
+                Some(FixStatus::TooFewMatches) => "too_few_matches",
+                Some(FixStatus::NoConsensus) => "no_consensus",
+                Some(FixStatus::ContradictsPrediction) => "contradicts_prediction",
+                None => "unknown",
+            };
+            *by_status.entry(name).or_insert(0u64) += 1;
+        }
+    }
+    let event_json = |kind: &str| -> Vec<Value> {
+        events
+            .iter()
+            .filter(|e| e.kind == kind)
+            .map(|e| {
+                // Frames from the request until a few ticks after the take-over.
+                let to = e.done_tick + 5;
+                json!({
+                    "stage": e.stage,
+                    "at_tick": e.at_tick,
+                    "took_over_at_tick": e.done_tick,
+                    "lost_frames": trace.lost_frames(e.at_tick, to),
+                    "missed_deadlines": trace.misses_between(e.at_tick, to),
+                    "from_instance": e.from_instance,
+                    "to_instance": e.to_instance,
+                    "duration_ms": e.duration_ms,
+                    "cause": e.cause,
+                    "binary": e.binary.display().to_string(),
+                })
+            })
+            .collect()
+    };
+    let ticks_flown = trace.ticks.values().filter(|r| r.truth.is_some()).count() as u64;
+    Ok(json!({
+        "scenario": config.scenario,
+        "mode": config.mode.name(),
+        "cores": cores,
+        "tick_s": config.dt,
+        "frames": frames,
+        "duration_s": ticks_flown.saturating_sub(1) as f64 * config.dt,
+        "stages": stages,
+        "end_to_end": end_to_end,
+        "accuracy": trace.accuracy(&config.areas),
+        "swaps": event_json("swap"),
+        "restarts": event_json("restart"),
+        "lost_frames": lost,
+        "ticks": ticks_flown,
+        "fix_status": by_status,
+        "wall_s": finite(wall_s),
+        "seed": config.seed,
+        "run": config.run,
+    }))
+}
+
+/// The per-stage latency table printed at the end of a run.
+pub fn table(report: &Value) -> String {
+    let mut out = format!(
+        "{:<9} {:>7} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7} {:>8} {:>8}\n",
+        "stage",
+        "count",
+        "p50 ms",
+        "p90 ms",
+        "p99 ms",
+        "p99.9 ms",
+        "max ms",
+        "misses",
+        "dropped",
+        "rejected"
+    );
+    let ms = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN) / 1e3;
+    let row = |name: &str, v: &Value| {
+        format!(
+            "{:<9} {:>7} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>7} {:>8} {:>8}\n",
+            name,
+            v["count"].as_u64().unwrap_or(0),
+            ms(v, "p50_us"),
+            ms(v, "p90_us"),
+            ms(v, "p99_us"),
+            ms(v, "p999_us"),
+            ms(v, "max_us"),
+            v["deadline_misses"].as_u64().unwrap_or(0),
+            v["dropped_inputs"].as_u64().unwrap_or(0),
+            v["rejected_inputs"].as_u64().unwrap_or(0),
+        )
+    };
+    for name in STAGES {
+        out += &row(name, &report["stages"][name]);
+    }
+    out += &row("e2e", &report["end_to_end"]);
+    let a = &report["accuracy"];
+    out += &format!(
+        "{} frames, {} fixes, {} lost; position RMSE {:.2} m ({:.2} m over the areas), max {:.1} m, tracking RMSE {:.1} m, ANEES {:.2}; {} swaps, {} restarts",
+        report["frames"],
+        a["fixes"],
+        report["lost_frames"],
+        a["position_rmse_m"].as_f64().unwrap_or(f64::NAN),
+        a["position_rmse_observed_m"].as_f64().unwrap_or(f64::NAN),
+        a["max_position_error_m"].as_f64().unwrap_or(f64::NAN),
+        a["tracking_rmse_m"].as_f64().unwrap_or(f64::NAN),
+        a["anees"].as_f64().unwrap_or(f64::NAN),
+        report["swaps"].as_array().map_or(0, Vec::len),
+        report["restarts"].as_array().map_or(0, Vec::len),
+    );
+    out
+}
+
+const BLUE: (u8, u8, u8) = (40, 90, 200);
+const BLACK: (u8, u8, u8) = (20, 20, 20);
+const RED: (u8, u8, u8) = (210, 40, 40);
+const GREEN: (u8, u8, u8) = (40, 150, 60);
+const STAGE_COLORS: [(u8, u8, u8); 6] = [
+    (40, 90, 200),
+    (230, 140, 20),
+    (40, 150, 60),
+    (210, 40, 40),
+    (120, 60, 170),
+    (20, 20, 20),
+];
+
+fn line(label: &str, points: Vec<(f64, f64)>, color: (u8, u8, u8)) -> Series {
+    Series {
+        label: label.into(),
+        points,
+        color,
+        style: Style::Line,
+    }
+}
+
+/// Writes `tracking.png`, `error.png`, `sigma.png` and `latency.png` into `dir`.
+pub fn plots(config: &PipelineConfig, trace: &Trace, dir: &Path) -> Result<()> {
+    let dt = config.dt;
+    let rows: Vec<(f64, &super::evaluator::TickRecord)> = trace
+        .ticks
+        .iter()
+        .map(|(k, r)| (*k as f64 * dt, r))
+        .collect();
+    let inside = |t: &[f64; 6]| {
+        config
+            .areas
+            .iter()
+            .any(|a| t[0] >= a[0] && t[0] <= a[2] && t[1] >= a[1] && t[1] <= a[3])
+    };
+    let mut bands = Vec::new();
+    let mut open: Option<f64> = None;
+    for (t, r) in &rows {
+        let seen = r.truth.as_ref().is_some_and(inside);
+        match (seen, open) {
+            (true, None) => open = Some(*t),
+            (false, Some(s)) => {
+                bands.push((s, *t));
+                open = None;
+            }
+            _ => {}
+        }
+    }
+    if let (Some(s), Some((t, _))) = (open, rows.last()) {
+        bands.push((s, *t));
+    }
+    let axes = ["x", "y", "z"];
+    let tracking: Vec<Panel> = (0..3)
+        .map(|a| Panel {
+            title: format!("{} tracking (fixes in red)", axes[a]),
+            x_label: "t, s".into(),
+            y_label: format!("{}, m", axes[a]),
+            series: vec![
+                line(
+                    "reference",
+                    rows.iter()
+                        .filter_map(|(t, r)| r.reference.map(|p| (*t, p[a])))
+                        .collect(),
+                    BLUE,
+                ),
+                line(
+                    "true",
+                    rows.iter()
+                        .filter_map(|(t, r)| r.truth.map(|p| (*t, p[a])))
+                        .collect(),
+                    BLACK,
+                ),
+                line(
+                    "estimate",
+                    rows.iter()
+                        .filter_map(|(t, r)| r.estimate.map(|(x, _)| (*t, x[a])))
+                        .collect(),
+                    GREEN,
+                ),
+                Series {
+                    label: "fix".into(),
+                    points: rows
+                        .iter()
+                        .filter_map(|(t, r)| {
+                            r.fix
+                                .filter(|(s, _)| *s == FixStatus::Ok as u32)
+                                .map(|(_, c)| (*t, c[a]))
+                        })
+                        .collect(),
+                    color: RED,
+                    style: Style::Squares,
+                },
+            ],
+            bands: bands.clone(),
+        })
+        .collect();
+    write_png(&dir.join("tracking.png"), &tracking, 1200, 300)?;
+
+    let error: Vec<Panel> = (0..3)
+        .map(|a| {
+            let mut err = Vec::new();
+            let mut hi = Vec::new();
+            let mut lo = Vec::new();
+            for (t, r) in &rows {
+                if let (Some(truth), Some((x, p))) = (r.truth, r.estimate) {
+                    err.push((*t, x[a] - truth[a]));
+                    let s = 3.0 * p[a][a].max(0.0).sqrt();
+                    hi.push((*t, s));
+                    lo.push((*t, -s));
+                }
+            }
+            Panel {
+                title: format!("{} error of the PKF and its 3-sigma band", axes[a]),
+                x_label: "t, s".into(),
+                y_label: "m".into(),
+                series: vec![
+                    line("error", err, BLACK),
+                    line("+3 sigma", hi, RED),
+                    line("-3 sigma", lo, RED),
+                ],
+                bands: bands.clone(),
+            }
+        })
+        .collect();
+    write_png(&dir.join("error.png"), &error, 1200, 300)?;
+
+    let sigma = Panel {
+        title: "sqrt(Pxx + Pyy + Pzz) and the position error".into(),
+        x_label: "t, s".into(),
+        y_label: "m".into(),
+        series: vec![
+            line(
+                "sqrt(trace P)",
+                rows.iter()
+                    .filter_map(|(t, r)| {
+                        r.estimate
+                            .map(|(_, p)| (*t, (p[0][0] + p[1][1] + p[2][2]).max(0.0).sqrt()))
+                    })
+                    .collect(),
+                BLUE,
+            ),
+            line(
+                "|error|",
+                rows.iter()
+                    .filter_map(|(t, r)| match (r.truth, r.estimate) {
+                        (Some(tr), Some((x, _))) => Some((
+                            *t,
+                            (Vector3::new(x[0], x[1], x[2]) - Vector3::new(tr[0], tr[1], tr[2]))
+                                .norm(),
+                        )),
+                        _ => None,
+                    })
+                    .collect(),
+                BLACK,
+            ),
+        ],
+        bands: bands.clone(),
+    };
+    write_png(&dir.join("sigma.png"), &[sigma], 1200, 360)?;
+
+    // Latency distributions: the quantile function of each stage's service
+    // time, and of the end-to-end latency.
+    let merged = merge(&config.stages_dir())?;
+    let quantiles: Vec<f64> = (0..=200)
+        .map(|i| 1.0 - 10f64.powf(-3.0 * i as f64 / 200.0))
+        .collect();
+    let curve = |h: &Histogram<u64>| -> Vec<(f64, f64)> {
+        quantiles
+            .iter()
+            .map(|q| {
+                (
+                    -(1.0 - q).max(1e-3).log10(),
+                    h.value_at_quantile(*q) as f64 / 1e6,
+                )
+            })
+            .collect()
+    };
+    let mut series = Vec::new();
+    for (i, name) in STAGES.iter().enumerate() {
+        if let Some(m) = merged.get(*name) {
+            if !m.service.is_empty() {
+                series.push(line(
+                    &format!("{name} service"),
+                    curve(&m.service),
+                    STAGE_COLORS[i],
+                ));
+            }
+        }
+    }
+    if let Some(m) = merged.get("control") {
+        if !m.since_capture.is_empty() {
+            series.push(line("end to end", curve(&m.since_capture), STAGE_COLORS[5]));
+        }
+    }
+    let latency = Panel {
+        title: "latency quantiles (x: 0 = p0, 1 = p90, 2 = p99, 3 = p99.9)".into(),
+        x_label: "-log10(1 - q)".into(),
+        y_label: "ms".into(),
+        series,
+        bands: Vec::new(),
+    };
+    write_png(&dir.join("latency.png"), &[latency], 1200, 420)?;
+    Ok(())
+}

@@ -1,0 +1,145 @@
+//! Scenario files for `lodestar run --scenario FILE` (TOML): every field is
+//! optional and overrides the built-in default scenario (the Monte Carlo
+//! default's route and areas over the default world). Unknown fields are
+//! errors, so a typo does not silently fall back to a default.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use lodestar_montecarlo::Scenario;
+use lodestar_stage::{CameraConfig, Mode, PipelineConfig};
+use serde::Deserialize;
+
+/// A scenario file's contents.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioFile {
+    /// Name in the report.
+    pub name: Option<String>,
+    /// Tick, s.
+    pub dt: Option<f64>,
+    /// A frame every this many ticks.
+    pub frame_every: Option<u32>,
+    /// Cruise speed, m/s.
+    pub speed: Option<f64>,
+    /// Reference waypoints `[x, y, z]`, m.
+    pub waypoints: Option<Vec<[f64; 3]>>,
+    /// Observation areas `[x0, y0, x1, y1]`, m.
+    pub areas: Option<Vec<[f64; 4]>>,
+    /// Wind W per tick, m/s.
+    pub perturbation_sigma: Option<f64>,
+    /// Horizontal and vertical acceleration limits, m/s².
+    pub accel_limits: Option<[f64; 2]>,
+    /// Initial estimate's standard deviations.
+    pub initial_sigma: Option<[f64; 6]>,
+    /// World folder.
+    pub world: Option<PathBuf>,
+    /// Map file.
+    pub map: Option<PathBuf>,
+    /// In-flight detector.
+    pub detector: Option<String>,
+    /// Most feature points a frame.
+    pub max_features: Option<usize>,
+    /// Pixel noise, px.
+    pub pixel_sigma: Option<f64>,
+    /// Map landmark errors, m.
+    pub landmark_sigma: Option<[f64; 3]>,
+    /// Most bearings a fix gives the filter.
+    pub max_bearings: Option<usize>,
+    /// PKF elevation form: range or paper.
+    pub pkf_form: Option<String>,
+    /// Render threads of the source.
+    pub render_threads: Option<usize>,
+    /// The camera.
+    pub camera: Option<CameraConfig>,
+}
+
+impl ScenarioFile {
+    /// Reads and parses `path`; errors name the file and the field.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read scenario {}", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("scenario {} is malformed", path.display()))
+    }
+}
+
+/// The default scenario as a pipeline config (run name, mode, seed and
+/// output folder filled in by the caller).
+pub fn default_config() -> PipelineConfig {
+    let s = Scenario::default();
+    PipelineConfig {
+        run: "default".into(),
+        scenario: "default".into(),
+        mode: Mode::Realtime,
+        seed: 1,
+        dt: s.dt,
+        frame_every: s.frame_every as u32,
+        ticks: s.ticks() as u64,
+        speed: s.speed,
+        waypoints: s.waypoints.iter().map(|w| [w.x, w.y, w.z]).collect(),
+        areas: s
+            .areas
+            .iter()
+            .map(|a| [a.x.0, a.y.0, a.x.1, a.y.1])
+            .collect(),
+        perturbation_sigma: s.perturbation_sigma,
+        accel_limits: [s.limits.max.x, s.limits.max.z],
+        initial_sigma: s.initial_sigma.into(),
+        world: "out/world".into(),
+        map: "out/map.ldmap".into(),
+        camera: CameraConfig::default(),
+        detector: "orb".into(),
+        max_features: 1500,
+        pixel_sigma: 1.5,
+        // Template features lifted through a 2 m DEM: about a pixel of the
+        // 2 m template horizontally, the DEM's interpolation error vertically.
+        landmark_sigma: [2.0, 2.0, 3.0],
+        max_bearings: 8,
+        pkf_form: "range".into(),
+        render_threads: 2,
+        out: "out/run".into(),
+    }
+}
+
+/// The default config with the file's overrides; `ticks` follows the route
+/// unless the caller limits the duration.
+pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
+    let mut c = default_config();
+    let Some((path, f)) = file else {
+        return Ok(c);
+    };
+    c.scenario = f.name.unwrap_or_else(|| {
+        path.file_stem()
+            .map_or("custom".into(), |s| s.to_string_lossy().into_owned())
+    });
+    macro_rules! take {
+        ($($field:ident),*) => {$( if let Some(v) = f.$field { c.$field = v; } )*};
+    }
+    take!(
+        dt,
+        frame_every,
+        speed,
+        waypoints,
+        areas,
+        perturbation_sigma,
+        accel_limits,
+        initial_sigma,
+        world,
+        map,
+        detector,
+        max_features,
+        pixel_sigma,
+        landmark_sigma,
+        max_bearings,
+        pkf_form,
+        render_threads,
+        camera
+    );
+    c.validate()
+        .with_context(|| format!("scenario {}", path.display()))?;
+    let reference = c
+        .reference()
+        .with_context(|| format!("scenario {}", path.display()))?;
+    c.ticks = (reference.duration() / c.dt).floor() as u64;
+    Ok(c)
+}

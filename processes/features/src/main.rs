@@ -1,0 +1,163 @@
+//! `lodestar-features`: extracts feature points from each frame (OpenCV) and
+//! matches them against the map database near the footprint the filter's
+//! prediction gives; publishes the 2D-3D correspondences (paper sec. 2).
+//!
+//! Frames are read in place from shared memory, newest only: a frame that was
+//! overwritten before this stage got to it is counted as dropped.
+
+use anyhow::{bail, Context as _, Result};
+use lodestar_features::{Detector, DetectorKind};
+use lodestar_geometry::PinholeCamera;
+use lodestar_mapdb::{frame_correspondences, FrameMatchOptions, MapDatabase};
+use lodestar_messages::{CorrespondenceMsg, EstimateMsg, Matches, Stamp, MAX_CORRESPONDENCES};
+use lodestar_stage::bus::FrameInput;
+use lodestar_stage::prior::{pose_prior, prior_from_state, prior_to_state};
+use lodestar_stage::{main_of, now_ns, Context, Flow, Harness, Input, Output, Stage, Topic};
+use lodestar_world::World;
+
+struct Features {
+    detector: Detector,
+    map: MapDatabase,
+    heights: (f64, f64),
+    options: FrameMatchOptions,
+    frames: FrameInput,
+    estimates: Input<EstimateMsg>,
+    out: Output<Matches>,
+    prior: Option<EstimateMsg>,
+    last_tick: Option<u64>,
+    frame_every: u64,
+    unguided: u64,
+}
+
+impl Features {
+    fn new(h: &mut Harness) -> Result<Self> {
+        let config = h.config().clone();
+        let world = World::load(&config.world)
+            .with_context(|| format!("world {}", config.world.display()))?;
+        let map = MapDatabase::load(&config.map, Some(lodestar_mapdb::world_fingerprint(&world)))
+            .with_context(|| format!("map {}", config.map.display()))?;
+        let kind: DetectorKind = config
+            .detector
+            .parse()
+            .map_err(|e| anyhow::anyhow!("detector: {e}"))?;
+        if map.detector.in_flight() != kind.in_flight() {
+            bail!(
+                "detector '{}' cannot match map {} built with {:?} descriptors",
+                config.detector,
+                config.map.display(),
+                map.detector
+            );
+        }
+        let detector = Detector::new(kind.in_flight(), config.max_features)?;
+        h.wake_on(&Topic::Frames)?;
+        h.wake_on(&Topic::Estimates)?;
+        let bus = h.bus();
+        Ok(Self {
+            detector,
+            heights: world.height_range(),
+            map,
+            options: FrameMatchOptions::default(),
+            frames: bus.frame_input()?,
+            estimates: bus.input(Topic::Estimates, 8)?,
+            out: bus.output(Topic::Matches)?,
+            prior: None,
+            last_tick: None,
+            frame_every: config.frame_every as u64,
+            unguided: 0,
+        })
+    }
+}
+
+impl Stage for Features {
+    fn step(&mut self, ctx: &mut Context) -> Result<Flow> {
+        for e in self.estimates.drain(ctx.metrics) {
+            if self.prior.is_none_or(|p| e.stamp.tick >= p.stamp.tick) {
+                self.prior = Some(e);
+            }
+        }
+        let Some(frame) = self.frames.latest(ctx.metrics) else {
+            return Ok(Flow::Continue);
+        };
+        let start = now_ns();
+        let header = *frame.user_header();
+        let tick = header.stamp.tick;
+        if self.last_tick.is_some_and(|t| tick <= t) {
+            return Ok(Flow::Continue); // served already (a resend, or history after a swap)
+        }
+        if let Some(last) = self.last_tick {
+            ctx.metrics
+                .dropped((tick - last).saturating_sub(self.frame_every) / self.frame_every);
+        }
+        let [fx, fy, cx, cy] = header.intrinsics;
+        let camera = PinholeCamera::new(fx, fy, cx, cy);
+        let prior = self.prior.map(|e| pose_prior(ctx.config, &e, tick));
+        if prior.is_none() {
+            self.unguided += 1;
+        }
+        let size = (header.width as usize, header.height as usize);
+        let found = frame_correspondences(
+            &mut self.detector,
+            &self.map,
+            &camera,
+            frame.payload(),
+            size,
+            prior.as_ref(),
+            self.heights,
+            &self.options,
+        );
+        drop(frame);
+        let mut msg = Matches {
+            stamp: Stamp::new(0, tick, header.stamp.capture_ns),
+            guided: prior.is_some() as u8,
+            prior_tick: self.prior.map_or(u64::MAX, |p| p.stamp.tick),
+            ..Default::default()
+        };
+        match found {
+            Ok(m) => {
+                msg.features = m.features as u32;
+                let mut best = m.correspondences;
+                best.sort_by(|a, b| a.ratio.total_cmp(&b.ratio));
+                best.truncate(MAX_CORRESPONDENCES);
+                for (slot, c) in msg.correspondences.iter_mut().zip(&best) {
+                    *slot = CorrespondenceMsg {
+                        pixel: c.pixel.into(),
+                        landmark: c.landmark.into(),
+                        score: c.ratio as f64,
+                    };
+                }
+                msg.count = best.len() as u32;
+            }
+            Err(e) => ctx.metrics.note_error(&format!("frame {tick}: {e}")),
+        }
+        self.out.send(msg)?;
+        ctx.metrics.served(tick, start, header.stamp.capture_ns);
+        self.last_tick = Some(tick);
+        Ok(Flow::Continue)
+    }
+
+    fn last_tick(&self) -> Option<u64> {
+        self.last_tick
+    }
+
+    fn handover_state(&self) -> Vec<f64> {
+        prior_to_state(self.prior.as_ref())
+    }
+
+    fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()> {
+        self.last_tick = last_tick;
+        self.prior = prior_from_state(state).or(self.prior);
+        Ok(())
+    }
+
+    fn refresh(&self) {
+        self.out.refresh();
+    }
+
+    fn extra(&self) -> serde_json::Value {
+        serde_json::json!({"unguided_frames": self.unguided})
+    }
+}
+
+fn main() {
+    main_of("features", Features::new);
+}

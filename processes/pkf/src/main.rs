@@ -1,0 +1,341 @@
+//! `lodestar-pkf`: the pseudo-measurement Kalman filter (paper sec. 3.2, 4).
+//! It predicts every tick with the acceleration the source applied (eq. 2,
+//! 11-12), corrects with each fix's bearings at the fix's capture tick
+//! (eq. 6, 10, 19; a late fix re-propagates the ticks after it), and
+//! publishes the state and covariance of each tick once that tick's fix is
+//! in, or, in realtime, once waiting longer would make the command late.
+
+use std::collections::VecDeque;
+use std::time::Duration;
+
+use anyhow::{ensure, Result};
+use lodestar_filter::{Bearing, BearingNoise, ElevationForm, Estimate, Pkf, Timeline};
+use lodestar_messages::{EstimateMsg, Fix, FixStatus, Stamp, Tick};
+use lodestar_stage::{main_of, now_ns, Context, Flow, Harness, Input, Mode, Output, Stage, Topic};
+use nalgebra::{Matrix6, Vector3, Vector6};
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+/// Ticks of history kept for late fixes.
+const HISTORY: usize = 64;
+/// Realtime: publish the prediction alone once a fix is this late (fraction of a tick).
+const FIX_WAIT: f64 = 0.8;
+
+/// The tick whose estimate is not out yet because its fix has not come.
+#[derive(Clone, Copy, Debug)]
+struct Waiting {
+    tick: u64,
+    capture_ns: u64,
+    since_ns: u64,
+}
+
+struct PkfStage {
+    filter: Pkf,
+    initial: Estimate,
+    timeline: Option<Timeline<Pkf>>,
+    waiting: Option<Waiting>,
+    ticks: Input<Tick>,
+    fixes: Input<Fix>,
+    out: Output<EstimateMsg>,
+    /// Fixes for ticks not yet predicted to (their tick message is still on its way).
+    early: Vec<Fix>,
+    /// Ticks whose fix has been applied.
+    applied: VecDeque<u64>,
+    capture: VecDeque<(u64, u64)>,
+    mode: Mode,
+    fix_wait_ns: u64,
+    late_fixes: u64,
+    too_old: u64,
+    published_without_fix: u64,
+    bearings_accepted: u64,
+    bearings_rejected: u64,
+}
+
+impl PkfStage {
+    fn new(h: &mut Harness) -> Result<Self> {
+        let config = h.config().clone();
+        let elevation = match config.pkf_form.as_str() {
+            "paper" => ElevationForm::Paper,
+            _ => ElevationForm::Range,
+        };
+        let filter = Pkf {
+            model: config.model(),
+            noise: BearingNoise {
+                landmark_sigma: Vector3::from(config.landmark_sigma),
+                // Every camera bearing carries its own tangent noise; these are unused.
+                tan_phi_sigma: 2e-3,
+                tan_lambda_sigma: 2e-3,
+            },
+            elevation,
+        };
+        // The launch point is known to within the initial sigmas.
+        let start = config.reference()?.at_tick(0, config.dt);
+        let sigma = Vector6::from(config.initial_sigma);
+        let mut rng = config.rng("initial-estimate", 0);
+        let mut x = Vector6::zeros();
+        x.fixed_rows_mut::<3>(0).copy_from(&start.position);
+        x.fixed_rows_mut::<3>(3).copy_from(&start.velocity);
+        for i in 0..6 {
+            x[i] += rng.sample::<f64, _>(StandardNormal) * sigma[i];
+        }
+        let initial = Estimate {
+            x,
+            p: Matrix6::from_diagonal(&sigma.component_mul(&sigma)),
+        };
+        h.wake_on(&Topic::Ticks)?;
+        h.wake_on(&Topic::Fixes)?;
+        let bus = h.bus();
+        Ok(Self {
+            filter,
+            initial,
+            timeline: None,
+            waiting: None,
+            ticks: bus.input(Topic::Ticks, 64)?,
+            fixes: bus.input(Topic::Fixes, 64)?,
+            out: bus.output(Topic::Estimates)?,
+            early: Vec::new(),
+            applied: VecDeque::new(),
+            capture: VecDeque::new(),
+            mode: config.mode,
+            fix_wait_ns: (FIX_WAIT * config.dt * 1e9) as u64,
+            late_fixes: 0,
+            too_old: 0,
+            published_without_fix: 0,
+            bearings_accepted: 0,
+            bearings_rejected: 0,
+        })
+    }
+
+    fn publish(
+        &mut self,
+        ctx: &mut Context,
+        tick: u64,
+        capture_ns: u64,
+        start_ns: u64,
+        fix: bool,
+    ) -> Result<()> {
+        let timeline = self.timeline.as_ref().expect("started");
+        let e = timeline.current();
+        let mut msg = EstimateMsg {
+            stamp: Stamp::new(0, tick, capture_ns),
+            x: e.x.into(),
+            fix_applied: fix as u8,
+            late_fixes: self.late_fixes,
+            ..Default::default()
+        };
+        for i in 0..6 {
+            for j in 0..6 {
+                msg.p[i][j] = e.p[(i, j)];
+            }
+        }
+        if !fix {
+            self.published_without_fix += 1;
+        }
+        self.out.send(msg)?;
+        ctx.metrics.served(tick, start_ns, capture_ns);
+        Ok(())
+    }
+
+    fn on_tick(&mut self, ctx: &mut Context, t: &Tick) -> Result<()> {
+        let now = now_ns();
+        match self.timeline.as_mut() {
+            None => {
+                self.timeline = Some(Timeline::new(
+                    self.filter,
+                    self.initial,
+                    t.stamp.tick,
+                    HISTORY,
+                ))
+            }
+            // Already predicted to: a resend, or history after a hand-over.
+            Some(timeline) if t.stamp.tick <= timeline.current_tick() => return Ok(()),
+            Some(timeline) => {
+                while timeline.current_tick() < t.stamp.tick {
+                    timeline.advance(&Vector3::from(t.applied_accel));
+                }
+            }
+        }
+        if self.waiting.take().is_some() {
+            // The previous tick's fix never came; its estimate went unpublished.
+            ctx.metrics.dropped(1);
+        }
+        self.capture.push_back((t.stamp.tick, t.stamp.capture_ns));
+        while self.capture.len() > HISTORY {
+            self.capture.pop_front();
+        }
+        if t.has_frame == 1 {
+            self.waiting = Some(Waiting {
+                tick: t.stamp.tick,
+                capture_ns: t.stamp.capture_ns,
+                since_ns: now,
+            });
+        } else {
+            self.publish(ctx, t.stamp.tick, t.stamp.capture_ns, now, false)?;
+        }
+        Ok(())
+    }
+
+    fn on_fix(&mut self, ctx: &mut Context, f: &Fix) -> Result<bool> {
+        let start = now_ns();
+        let Some(timeline) = self.timeline.as_mut() else {
+            return Ok(false);
+        };
+        let tick = f.stamp.tick;
+        if tick > timeline.current_tick() {
+            return Ok(false); // keep it until its tick arrives
+        }
+        if self.applied.contains(&tick) {
+            return Ok(true);
+        }
+        if f.status() == Some(FixStatus::Ok) {
+            let bearings: Vec<Bearing> = f
+                .entries()
+                .iter()
+                .map(|b| Bearing {
+                    landmark: Vector3::from(b.landmark),
+                    phi: b.phi,
+                    lambda: b.lambda,
+                    tan_sigma: Some(b.tan_sigma),
+                })
+                .collect();
+            match timeline.correct(tick, &bearings) {
+                Ok(c) => {
+                    self.bearings_accepted += c.accepted as u64;
+                    self.bearings_rejected += c.rejected.len() as u64;
+                }
+                Err(_) => {
+                    self.too_old += 1;
+                    ctx.metrics.dropped(1);
+                    return Ok(true);
+                }
+            }
+        }
+        self.applied.push_back(tick);
+        while self.applied.len() > HISTORY {
+            self.applied.pop_front();
+        }
+        match self.waiting {
+            Some(w) if w.tick == tick => {
+                self.waiting = None;
+                self.publish(
+                    ctx,
+                    tick,
+                    w.capture_ns,
+                    start,
+                    f.status() == Some(FixStatus::Ok),
+                )?;
+            }
+            _ => self.late_fixes += 1,
+        }
+        Ok(true)
+    }
+}
+
+impl Stage for PkfStage {
+    fn step(&mut self, ctx: &mut Context) -> Result<Flow> {
+        let mut ticks = self.ticks.drain(ctx.metrics);
+        ticks.sort_by_key(|t| t.stamp.tick);
+        let mut fixes = std::mem::take(&mut self.early);
+        fixes.extend(self.fixes.drain(ctx.metrics));
+        fixes.sort_by_key(|f| f.stamp.tick);
+        // Interleave by tick: a fix is applied once its tick has been predicted to.
+        let mut fi = 0;
+        for t in &ticks {
+            while fi < fixes.len() && fixes[fi].stamp.tick < t.stamp.tick {
+                if !self.on_fix(ctx, &fixes[fi])? {
+                    self.early.push(fixes[fi]);
+                }
+                fi += 1;
+            }
+            self.on_tick(ctx, t)?;
+        }
+        for f in &fixes[fi..] {
+            if !self.on_fix(ctx, f)? {
+                self.early.push(*f);
+            }
+        }
+        if self.mode == Mode::Realtime {
+            if let Some(w) = self.waiting {
+                if now_ns() >= w.capture_ns + self.fix_wait_ns {
+                    self.waiting = None;
+                    self.publish(ctx, w.tick, w.capture_ns, w.since_ns, false)?;
+                }
+            }
+        }
+        Ok(Flow::Continue)
+    }
+
+    fn timeout(&self, now: u64) -> Option<Duration> {
+        match (self.mode, self.waiting) {
+            (Mode::Realtime, Some(w)) => Some(Duration::from_nanos(
+                (w.capture_ns + self.fix_wait_ns).saturating_sub(now),
+            )),
+            _ => None,
+        }
+    }
+
+    fn last_tick(&self) -> Option<u64> {
+        self.timeline.as_ref().map(|t| t.current_tick())
+    }
+
+    fn handover_state(&self) -> Vec<f64> {
+        let Some(t) = self.timeline.as_ref() else {
+            return Vec::new();
+        };
+        let e = t.current();
+        let mut s: Vec<f64> = e.x.iter().copied().collect();
+        s.extend(e.p.transpose().iter()); // row-major
+        match self.waiting {
+            Some(w) => s.extend([1.0, w.capture_ns as f64]),
+            None => s.extend([0.0, 0.0]),
+        }
+        s.push(self.late_fixes as f64);
+        s
+    }
+
+    fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()> {
+        let Some(tick) = last_tick else {
+            return Ok(()); // the predecessor had not started: start afresh
+        };
+        ensure!(
+            state.len() >= 42,
+            "pkf hand-over state has {} numbers, expected at least 42",
+            state.len()
+        );
+        let estimate = Estimate {
+            x: Vector6::from_column_slice(&state[..6]),
+            p: Matrix6::from_row_slice(&state[6..42]),
+        };
+        self.timeline = Some(Timeline::new(self.filter, estimate, tick, HISTORY));
+        self.capture.push_back((tick, 0));
+        if state.len() >= 45 {
+            if state[42] == 1.0 {
+                self.waiting = Some(Waiting {
+                    tick,
+                    capture_ns: state[43] as u64,
+                    since_ns: now_ns(),
+                });
+            }
+            self.late_fixes = state[44] as u64;
+        }
+        Ok(())
+    }
+
+    fn refresh(&self) {
+        self.out.refresh();
+    }
+
+    fn extra(&self) -> serde_json::Value {
+        serde_json::json!({
+            "late_fixes": self.late_fixes,
+            "fixes_too_old": self.too_old,
+            "published_without_fix": self.published_without_fix,
+            "bearings_accepted": self.bearings_accepted,
+            "bearings_rejected": self.bearings_rejected,
+        })
+    }
+}
+
+fn main() {
+    main_of("pkf", PkfStage::new);
+}

@@ -1,0 +1,168 @@
+//! `lodestar-ransac`: gates each frame's correspondences with the predicted
+//! pose, runs P3P-RANSAC with adaptive N and least-squares refinement, rejects
+//! a fix that contradicts the prediction, and publishes the pose and the
+//! bearings of a spread of its inliers with their noise (paper sec. 2, 5).
+//! Every frame gets an answer, a failed one with its reason.
+
+use anyhow::Result;
+use lodestar_geometry::{estimate_pose, fix_bearings, PinholeCamera, PoseError, PoseOptions};
+use lodestar_messages::{BearingMsg, EstimateMsg, Fix, FixStatus, Matches, Stamp};
+use lodestar_stage::prior::{pose_prior, prior_from_state, prior_to_state};
+use lodestar_stage::{main_of, now_ns, Context, Flow, Harness, Input, Output, Stage, Topic};
+use nalgebra::{Vector2, Vector3};
+
+struct Ransac {
+    camera: PinholeCamera,
+    matches: Input<Matches>,
+    estimates: Input<EstimateMsg>,
+    out: Output<Fix>,
+    prior: Option<EstimateMsg>,
+    last_tick: Option<u64>,
+    frame_every: u64,
+    by_status: [u64; 4],
+}
+
+impl Ransac {
+    fn new(h: &mut Harness) -> Result<Self> {
+        let c = h.config().camera;
+        h.wake_on(&Topic::Matches)?;
+        h.wake_on(&Topic::Estimates)?;
+        let frame_every = h.config().frame_every as u64;
+        let bus = h.bus();
+        Ok(Self {
+            camera: PinholeCamera::new(c.fx, c.fy, c.cx, c.cy),
+            matches: bus.input(Topic::Matches, 1)?,
+            estimates: bus.input(Topic::Estimates, 8)?,
+            out: bus.output(Topic::Fixes)?,
+            prior: None,
+            last_tick: None,
+            frame_every,
+            by_status: [0; 4],
+        })
+    }
+}
+
+fn status_of(e: &PoseError) -> FixStatus {
+    match e {
+        PoseError::TooFewCorrespondences { .. } | PoseError::TooFewAfterGate { .. } => {
+            FixStatus::TooFewMatches
+        }
+        PoseError::ContradictsPrediction { .. } => FixStatus::ContradictsPrediction,
+        _ => FixStatus::NoConsensus,
+    }
+}
+
+impl Stage for Ransac {
+    fn step(&mut self, ctx: &mut Context) -> Result<Flow> {
+        for e in self.estimates.drain(ctx.metrics) {
+            if self.prior.is_none_or(|p| e.stamp.tick >= p.stamp.tick) {
+                self.prior = Some(e);
+            }
+        }
+        let Some(sample) = self.matches.latest(ctx.metrics) else {
+            return Ok(Flow::Continue);
+        };
+        let start = now_ns();
+        let m = sample.payload();
+        let tick = m.stamp.tick;
+        if self.last_tick.is_some_and(|t| tick <= t) {
+            return Ok(Flow::Continue);
+        }
+        if let Some(last) = self.last_tick {
+            ctx.metrics
+                .dropped((tick - last).saturating_sub(self.frame_every) / self.frame_every);
+        }
+        let pixels: Vec<Vector2<f64>> = m.entries().iter().map(|c| c.pixel.into()).collect();
+        let points: Vec<Vector3<f64>> = m.entries().iter().map(|c| c.landmark.into()).collect();
+        let capture_ns = m.stamp.capture_ns;
+        drop(sample);
+
+        let config = ctx.config;
+        let prior = self.prior.map(|e| pose_prior(config, &e, tick));
+        let mut options = PoseOptions::default();
+        // The same draws in every run with this seed, whichever instance serves the frame.
+        options.ransac.seed = config.seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        let mut fix = Fix {
+            stamp: Stamp::new(0, tick, capture_ns),
+            matches: pixels.len() as u32,
+            ..Default::default()
+        };
+        match estimate_pose(&self.camera, &pixels, &points, &options, prior.as_ref()) {
+            Ok(pose_fix) => {
+                let attitude_sigma = pose_fix
+                    .covariance
+                    .map_or(config.camera.attitude_sigma, |c| {
+                        (c.fixed_view::<3, 3>(0, 0).trace() / 3.0).max(0.0).sqrt()
+                    });
+                let bearings = fix_bearings(
+                    &self.camera,
+                    &pose_fix.pose,
+                    &pixels,
+                    &points,
+                    &pose_fix.inliers,
+                    config.max_bearings,
+                    config.pixel_sigma.max(pose_fix.rms_px),
+                    attitude_sigma,
+                );
+                fix.status = FixStatus::Ok as u32;
+                fix.inliers = pose_fix.inliers.len() as u32;
+                fix.iterations = pose_fix.iterations as u32;
+                fix.gated = pose_fix.gated_count as u32;
+                fix.rms_px = pose_fix.rms_px;
+                let a = pose_fix.pose.rotation;
+                fix.rotation = std::array::from_fn(|i| std::array::from_fn(|j| a[(i, j)]));
+                fix.centre = pose_fix.pose.centre.into();
+                if let Some(c) = pose_fix.covariance {
+                    fix.centre_covariance =
+                        std::array::from_fn(|i| std::array::from_fn(|j| c[(3 + i, 3 + j)]));
+                }
+                fix.bearing_count = bearings.len() as u32;
+                for (slot, b) in fix.bearings.iter_mut().zip(&bearings) {
+                    *slot = BearingMsg {
+                        landmark: b.landmark.into(),
+                        phi: b.phi,
+                        lambda: b.lambda,
+                        tan_sigma: b.tan_sigma,
+                    };
+                }
+            }
+            Err(e) => fix.status = status_of(&e) as u32,
+        }
+        self.by_status[fix.status as usize] += 1;
+        self.out.send(fix)?;
+        ctx.metrics.served(tick, start, capture_ns);
+        self.last_tick = Some(tick);
+        Ok(Flow::Continue)
+    }
+
+    fn last_tick(&self) -> Option<u64> {
+        self.last_tick
+    }
+
+    fn handover_state(&self) -> Vec<f64> {
+        prior_to_state(self.prior.as_ref())
+    }
+
+    fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()> {
+        self.last_tick = last_tick;
+        self.prior = prior_from_state(state).or(self.prior);
+        Ok(())
+    }
+
+    fn refresh(&self) {
+        self.out.refresh();
+    }
+
+    fn extra(&self) -> serde_json::Value {
+        serde_json::json!({
+            "fixes_ok": self.by_status[0],
+            "too_few_matches": self.by_status[1],
+            "no_consensus": self.by_status[2],
+            "contradicts_prediction": self.by_status[3],
+        })
+    }
+}
+
+fn main() {
+    main_of("ransac", Ransac::new);
+}

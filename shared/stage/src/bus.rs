@@ -1,0 +1,451 @@
+//! The services of one pipeline run and the ports on them.
+//!
+//! Every topic is an iceoryx2 publish-subscribe service `lodestar/RUN/TOPIC`
+//! with a sibling event service `lodestar/RUN/TOPIC.event`: a publisher
+//! notifies after each send, and a subscriber's process sleeps on the event's
+//! listener in a WaitSet. Every process opens a topic with the same quality of
+//! service ([`Topic::qos`]), so whichever starts first creates it.
+
+use std::fmt::Debug;
+
+use anyhow::{anyhow, Result};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut::SampleMut;
+use lodestar_messages::{FrameHeader, Message};
+
+use crate::clock::now_ns;
+use crate::metrics::Metrics;
+
+/// The service type: inter-process, shared memory.
+pub type Svc = ipc::Service;
+
+/// Publishers one topic allows: two instances of a stage during a swap, the
+/// launcher and a test's injector.
+const MAX_PUBLISHERS: usize = 6;
+/// Subscribers one topic allows.
+const MAX_SUBSCRIBERS: usize = 10;
+/// Nodes one topic allows.
+const MAX_NODES: usize = 20;
+
+/// A topic of the pipeline.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Topic {
+    /// Camera frames (latest-only).
+    Frames,
+    /// One message a tick from the source: the applied acceleration.
+    Ticks,
+    /// 2D-3D correspondences of a frame (latest-only).
+    Matches,
+    /// Pose fixes and their bearings.
+    Fixes,
+    /// Filter estimates.
+    Estimates,
+    /// Control commands.
+    Commands,
+    /// The true state, for the evaluator only.
+    Truth,
+    /// Periodic per-process statistics.
+    Stats,
+    /// Requests from the launcher to a stage.
+    Requests(String),
+    /// Hand-over state for a stage's successor.
+    Handover(String),
+    /// Requests to the launcher (`lodestar swap`).
+    Launcher,
+    /// The launcher's answers.
+    LauncherReply,
+}
+
+impl Topic {
+    /// The last part of the service name.
+    pub fn path(&self) -> String {
+        match self {
+            Topic::Frames => "frames".into(),
+            Topic::Ticks => "ticks".into(),
+            Topic::Matches => "matches".into(),
+            Topic::Fixes => "fixes".into(),
+            Topic::Estimates => "estimates".into(),
+            Topic::Commands => "commands".into(),
+            Topic::Truth => "truth".into(),
+            Topic::Stats => "stats".into(),
+            Topic::Requests(stage) => format!("requests/{stage}"),
+            Topic::Handover(stage) => format!("handover/{stage}"),
+            Topic::Launcher => "launcher".into(),
+            Topic::LauncherReply => "launcher-reply".into(),
+        }
+    }
+
+    /// `(largest subscriber buffer, history)`. History lets a process that
+    /// attaches late (a successor, a restarted stage) get the newest samples.
+    pub fn qos(&self) -> (usize, usize) {
+        match self {
+            Topic::Frames | Topic::Matches => (4, 1),
+            Topic::Ticks => (64, 32),
+            Topic::Fixes => (64, 8),
+            Topic::Estimates | Topic::Commands => (64, 1),
+            Topic::Truth | Topic::Stats => (512, 0),
+            _ => (16, 0),
+        }
+    }
+}
+
+/// A process's view of one run's services.
+pub struct Bus {
+    node: Node<Svc>,
+    run: String,
+    instance: u32,
+}
+
+impl Bus {
+    /// A node named `name` in run `run`; `instance` goes into every stamp it sends.
+    pub fn new(run: &str, name: &str, instance: u32) -> Result<Self> {
+        set_log_level(LogLevel::Error);
+        let node_name: NodeName = format!("{run}-{name}-{instance}")
+            .as_str()
+            .try_into()
+            .map_err(|e| anyhow!("node name for {name}: {e:?}"))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .create::<Svc>()
+            .map_err(|e| anyhow!("cannot create the iceoryx2 node of {name}: {e:?}"))?;
+        Ok(Self {
+            node,
+            run: run.to_string(),
+            instance,
+        })
+    }
+
+    /// The node.
+    pub fn node(&self) -> &Node<Svc> {
+        &self.node
+    }
+
+    /// This process's instance number.
+    pub fn instance(&self) -> u32 {
+        self.instance
+    }
+
+    /// Removes what dead processes left behind (their nodes, ports and shared memory).
+    pub fn clean_up_dead_nodes(&self) -> (u64, u64) {
+        let state = self.node.try_cleanup_dead_nodes();
+        (state.cleanups, state.failed_cleanups)
+    }
+
+    fn name(&self, topic: &Topic, suffix: &str) -> Result<ServiceName> {
+        let text = format!("lodestar/{}/{}{}", self.run, topic.path(), suffix);
+        text.as_str()
+            .try_into()
+            .map_err(|e| anyhow!("service name {text}: {e:?}"))
+    }
+
+    fn event(&self, topic: &Topic) -> Result<PortFactoryEvent> {
+        let name = self.name(topic, ".event")?;
+        self.node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(MAX_PUBLISHERS + 2)
+            .max_listeners(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+            .map_err(|e| anyhow!("cannot open the event service {name}: {e:?}"))
+    }
+
+    /// A listener on `topic`'s notifications, for a WaitSet.
+    pub fn listener(&self, topic: &Topic) -> Result<Listener<Svc>> {
+        self.event(topic)?
+            .listener_builder()
+            .create()
+            .map_err(|e| anyhow!("cannot listen on {}: {e:?}", topic.path()))
+    }
+
+    fn notifier(&self, topic: &Topic) -> Result<Notifier<Svc>> {
+        self.event(topic)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| anyhow!("cannot notify on {}: {e:?}", topic.path()))
+    }
+
+    fn service<T: Message>(&self, topic: &Topic) -> Result<PortFactoryPubSub<T, ()>> {
+        let name = self.name(topic, "")?;
+        let (buffer, history) = topic.qos();
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .max_publishers(MAX_PUBLISHERS)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .subscriber_max_buffer_size(buffer)
+            .history_size(history)
+            .subscriber_max_borrowed_samples(2)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| anyhow!("cannot open the service {name}: {e:?}"))
+    }
+
+    /// A publisher on `topic`.
+    pub fn output<T: Message>(&self, topic: Topic) -> Result<Output<T>> {
+        let publisher = self
+            .service::<T>(&topic)?
+            .publisher_builder()
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| anyhow!("cannot publish on {}: {e:?}", topic.path()))?;
+        Ok(Output {
+            notifier: self.notifier(&topic)?,
+            publisher,
+            instance: self.instance,
+            topic,
+        })
+    }
+
+    /// A subscriber on `topic` keeping up to `buffer` unread samples (1: latest only).
+    pub fn input<T: Message>(&self, topic: Topic, buffer: usize) -> Result<Input<T>> {
+        let subscriber = self
+            .service::<T>(&topic)?
+            .subscriber_builder()
+            .buffer_size(buffer.clamp(1, topic.qos().0))
+            .create()
+            .map_err(|e| anyhow!("cannot subscribe to {}: {e:?}", topic.path()))?;
+        Ok(Input { subscriber, topic })
+    }
+
+    fn frame_service(&self) -> Result<PortFactoryFrames> {
+        let name = self.name(&Topic::Frames, "")?;
+        let (buffer, history) = Topic::Frames.qos();
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FrameHeader>()
+            .max_publishers(MAX_PUBLISHERS)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .subscriber_max_buffer_size(buffer)
+            .history_size(history)
+            .subscriber_max_borrowed_samples(2)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| anyhow!("cannot open the frame service {name}: {e:?}"))
+    }
+
+    /// The frame publisher, for frames of `pixels` bytes.
+    pub fn frame_output(&self, pixels: usize) -> Result<FrameOutput> {
+        let publisher = self
+            .frame_service()?
+            .publisher_builder()
+            .initial_max_slice_len(pixels)
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| anyhow!("cannot publish frames: {e:?}"))?;
+        Ok(FrameOutput {
+            publisher,
+            notifier: self.notifier(&Topic::Frames)?,
+            instance: self.instance,
+        })
+    }
+
+    /// A latest-only frame subscriber.
+    pub fn frame_input(&self) -> Result<FrameInput> {
+        let subscriber = self
+            .frame_service()?
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(|e| anyhow!("cannot subscribe to frames: {e:?}"))?;
+        Ok(FrameInput { subscriber })
+    }
+}
+
+type PortFactoryEvent = iceoryx2::service::port_factory::event::PortFactory<Svc>;
+type PortFactoryPubSub<T, H> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, H>;
+type PortFactoryFrames = PortFactoryPubSub<[u8], FrameHeader>;
+
+/// A publisher with its notifier.
+pub struct Output<T: Message> {
+    publisher: Publisher<Svc, T, ()>,
+    notifier: Notifier<Svc>,
+    instance: u32,
+    topic: Topic,
+}
+
+impl<T: Message> Output<T> {
+    /// Stamps `value` with this instance and the publish time, sends it and
+    /// wakes the subscribers.
+    pub fn send(&self, mut value: T) -> Result<()> {
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| anyhow!("cannot loan a sample on {}: {e:?}", self.topic.path()))?;
+        let stamp = value.stamp_mut();
+        stamp.instance = self.instance;
+        stamp.publish_ns = now_ns();
+        sample
+            .write_payload(value)
+            .send()
+            .map_err(|e| anyhow!("cannot send on {}: {e:?}", self.topic.path()))?;
+        self.notify();
+        Ok(())
+    }
+
+    /// Sends `value` exactly as given (no stamping): for tests that inject
+    /// malformed messages.
+    pub fn send_raw(&self, value: T) -> Result<()> {
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| anyhow!("cannot loan a sample on {}: {e:?}", self.topic.path()))?;
+        sample
+            .write_payload(value)
+            .send()
+            .map_err(|e| anyhow!("cannot send on {}: {e:?}", self.topic.path()))?;
+        self.notify();
+        Ok(())
+    }
+
+    fn notify(&self) {
+        // A missing listener is not an error: nobody may be subscribed yet.
+        let _ = self.notifier.notify();
+    }
+
+    /// Connects subscribers that attached since the last send and delivers
+    /// them the history.
+    pub fn refresh(&self) {
+        let _ = self.publisher.update_connections();
+        let _ = self.notifier.notify();
+    }
+}
+
+/// A subscriber.
+pub struct Input<T: Message> {
+    subscriber: Subscriber<Svc, T, ()>,
+    topic: Topic,
+}
+
+impl<T: Message> Input<T> {
+    /// The next sample that passes validation; malformed ones are counted as
+    /// rejected in `metrics` and skipped. Records the input's age.
+    pub fn next_valid(&self, metrics: &mut Metrics) -> Option<Sample<Svc, T, ()>> {
+        loop {
+            let sample = match self.subscriber.receive() {
+                Ok(Some(s)) => s,
+                Ok(None) => return None,
+                Err(e) => {
+                    metrics.note_error(&format!("receive on {}: {e:?}", self.topic.path()));
+                    return None;
+                }
+            };
+            match sample.payload().validate() {
+                Ok(()) => {
+                    metrics.received(sample.payload().stamp().publish_ns);
+                    return Some(sample);
+                }
+                Err(why) => metrics.reject(&self.topic.path(), &why),
+            }
+        }
+    }
+
+    /// Every valid waiting sample, copied out (for small messages).
+    pub fn drain(&self, metrics: &mut Metrics) -> Vec<T> {
+        let mut out = Vec::new();
+        while let Some(s) = self.next_valid(metrics) {
+            out.push(*s.payload());
+        }
+        out
+    }
+
+    /// Only the newest valid waiting sample (the stage counts what it skipped
+    /// from the gap in ticks).
+    pub fn latest(&self, metrics: &mut Metrics) -> Option<Sample<Svc, T, ()>> {
+        let mut newest = self.next_valid(metrics)?;
+        while let Some(s) = self.next_valid(metrics) {
+            newest = s;
+        }
+        Some(newest)
+    }
+
+    /// The topic.
+    pub fn topic(&self) -> &Topic {
+        &self.topic
+    }
+}
+
+/// The source's frame publisher: frames are rendered straight into loaned
+/// shared memory and sent without a copy.
+pub struct FrameOutput {
+    publisher: Publisher<Svc, [u8], FrameHeader>,
+    notifier: Notifier<Svc>,
+    instance: u32,
+}
+
+/// A loaned frame sample being filled in.
+pub type FrameSample = SampleMut<Svc, [u8], FrameHeader>;
+
+impl FrameOutput {
+    /// Loans a zeroed frame of `pixels` bytes in shared memory.
+    pub fn loan(&self, pixels: usize) -> Result<FrameSample> {
+        let sample = self
+            .publisher
+            .loan_slice_uninit(pixels)
+            .map_err(|e| anyhow!("cannot loan a frame of {pixels} bytes: {e:?}"))?;
+        Ok(sample.write_from_fn(|_| 0))
+    }
+
+    /// Stamps the header's publish time and this instance, sends and notifies.
+    pub fn send(&self, mut sample: FrameSample) -> Result<()> {
+        let header = sample.user_header_mut();
+        header.stamp.instance = self.instance;
+        header.stamp.publish_ns = now_ns();
+        sample
+            .send()
+            .map_err(|e| anyhow!("cannot send a frame: {e:?}"))?;
+        let _ = self.notifier.notify();
+        Ok(())
+    }
+
+    /// See [`Output::refresh`].
+    pub fn refresh(&self) {
+        let _ = self.publisher.update_connections();
+        let _ = self.notifier.notify();
+    }
+}
+
+/// A latest-only frame subscriber.
+pub struct FrameInput {
+    subscriber: Subscriber<Svc, [u8], FrameHeader>,
+}
+
+/// A received frame, read in place in shared memory.
+pub type FrameRef = Sample<Svc, [u8], FrameHeader>;
+
+impl FrameInput {
+    /// The newest valid frame waiting, if any (the stage counts what it
+    /// skipped from the gap in ticks).
+    pub fn latest(&self, metrics: &mut Metrics) -> Option<FrameRef> {
+        let mut newest: Option<FrameRef> = None;
+        loop {
+            let sample = match self.subscriber.receive() {
+                Ok(Some(s)) => s,
+                Ok(None) => break,
+                Err(e) => {
+                    metrics.note_error(&format!("receive on frames: {e:?}"));
+                    break;
+                }
+            };
+            let header = *sample.user_header();
+            match header.validate_with_len(sample.payload().len()) {
+                Ok(()) => {
+                    metrics.received(header.stamp.publish_ns);
+                    newest = Some(sample);
+                }
+                Err(why) => metrics.reject("frames", &why),
+            }
+        }
+        newest
+    }
+}

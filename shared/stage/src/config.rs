@@ -1,0 +1,241 @@
+//! The resolved pipeline configuration the launcher writes and every stage reads.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context as _, Result};
+use serde::{Deserialize, Serialize};
+
+/// How the source paces ticks (DESIGN.md's timing model).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Ticks by the wall clock; a late command is a deadline miss.
+    Realtime,
+    /// The source waits for the command of tick k before tick k+1.
+    Lockstep,
+}
+
+impl std::str::FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "realtime" => Ok(Self::Realtime),
+            "lockstep" => Ok(Self::Lockstep),
+            other => Err(format!("mode '{other}': expected realtime or lockstep")),
+        }
+    }
+}
+
+impl Mode {
+    /// The name used in `report.json`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Realtime => "realtime",
+            Self::Lockstep => "lockstep",
+        }
+    }
+}
+
+/// The on-board camera (fields left out of a scenario file keep their defaults).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraConfig {
+    /// Image width, px.
+    pub width: u32,
+    /// Image height, px.
+    pub height: u32,
+    /// Focal lengths and principal point, px.
+    pub fx: f64,
+    /// See `fx`.
+    pub fy: f64,
+    /// See `fx`.
+    pub cx: f64,
+    /// See `fx`.
+    pub cy: f64,
+    /// Attitude jitter of the strapped-down camera, rad (1 sigma per axis).
+    pub attitude_sigma: f64,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        Self {
+            width: 640,
+            height: 480,
+            fx: 554.0,
+            fy: 554.0,
+            cx: 320.0,
+            cy: 240.0,
+            attitude_sigma: 0.005,
+        }
+    }
+}
+
+/// Everything the stages of one run need, resolved by the launcher.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PipelineConfig {
+    /// Name of the run; prefixes every service, so that runs do not meet.
+    pub run: String,
+    /// Scenario name, as in the report.
+    pub scenario: String,
+    /// Tick pacing.
+    pub mode: Mode,
+    /// Seed of the wind, the camera jitter, the initial error and RANSAC.
+    pub seed: u64,
+    /// Tick, s.
+    pub dt: f64,
+    /// A frame every this many ticks.
+    pub frame_every: u32,
+    /// Ticks to fly.
+    pub ticks: u64,
+    /// Cruise speed of the reference, m/s.
+    pub speed: f64,
+    /// Reference waypoints, m.
+    pub waypoints: Vec<[f64; 3]>,
+    /// Observation areas `x0, y0, x1, y1` (for the report's observed RMSE).
+    pub areas: Vec<[f64; 4]>,
+    /// Wind perturbation per tick and velocity component, m/s (eq. 2's W).
+    pub perturbation_sigma: f64,
+    /// Horizontal and vertical acceleration limits, m/s².
+    pub accel_limits: [f64; 2],
+    /// Initial estimate's standard deviations: 3 positions (m), 3 velocities (m/s).
+    pub initial_sigma: [f64; 6],
+    /// World folder (GeoTIFFs and world.json).
+    pub world: PathBuf,
+    /// Map database file.
+    pub map: PathBuf,
+    /// The camera.
+    pub camera: CameraConfig,
+    /// In-flight detector (orb, akaze, sift).
+    pub detector: String,
+    /// Most feature points per frame.
+    pub max_features: usize,
+    /// Pixel noise assumed by the gate and the bearing noise, px.
+    pub pixel_sigma: f64,
+    /// Map landmark errors, m.
+    pub landmark_sigma: [f64; 3],
+    /// Most bearings of one fix given to the filter.
+    pub max_bearings: usize,
+    /// The PKF's elevation pseudo-measurement: `range` (default) or `paper` (eq. 6 as printed).
+    pub pkf_form: String,
+    /// Render threads of the source.
+    pub render_threads: usize,
+    /// Where stages write their histograms (`DIR/stages`).
+    pub out: PathBuf,
+}
+
+impl PipelineConfig {
+    /// Reads the file the launcher wrote.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read pipeline config {}", path.display()))?;
+        let config: Self = serde_json::from_str(&text)
+            .with_context(|| format!("pipeline config {} is malformed", path.display()))?;
+        config
+            .validate()
+            .with_context(|| format!("pipeline config {}", path.display()))?;
+        Ok(config)
+    }
+
+    /// Checks ranges; the error names the field.
+    pub fn validate(&self) -> Result<()> {
+        if self.run.is_empty()
+            || !self
+                .run
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            bail!("run '{}': use letters, digits, '-' and '_'", self.run);
+        }
+        if !(self.dt.is_finite() && self.dt > 0.0) {
+            bail!("dt = {}: must be a positive number of seconds", self.dt);
+        }
+        if self.frame_every == 0 {
+            bail!("frame_every must be at least 1");
+        }
+        if self.waypoints.len() < 2 {
+            bail!("waypoints: need at least two");
+        }
+        if self.waypoints.iter().flatten().any(|v| !v.is_finite()) {
+            bail!("waypoints: every coordinate must be a finite number");
+        }
+        if !(self.speed.is_finite() && self.speed > 0.0) {
+            bail!("speed = {}: must be positive", self.speed);
+        }
+        if self
+            .accel_limits
+            .iter()
+            .any(|a| !(a.is_finite() && *a > 0.0))
+        {
+            bail!("accel_limits: both must be positive");
+        }
+        let c = &self.camera;
+        if c.width == 0 || c.height == 0 || !(c.fx > 0.0 && c.fy > 0.0) {
+            bail!("camera: width, height, fx and fy must be positive");
+        }
+        if self.max_bearings == 0 || self.max_bearings > lodestar_messages::MAX_BEARINGS {
+            bail!(
+                "max_bearings = {}: must be within 1..={}",
+                self.max_bearings,
+                lodestar_messages::MAX_BEARINGS
+            );
+        }
+        if !matches!(self.pkf_form.as_str(), "range" | "paper") {
+            bail!("pkf_form '{}': expected range or paper", self.pkf_form);
+        }
+        if !(self.pixel_sigma > 0.0) || self.landmark_sigma.iter().any(|s| !(*s > 0.0)) {
+            bail!("pixel_sigma and landmark_sigma must be positive");
+        }
+        Ok(())
+    }
+
+    /// The tick period, ns.
+    pub fn tick_ns(&self) -> u64 {
+        (self.dt * 1e9).round() as u64
+    }
+
+    /// Folder of the stages' histogram files.
+    pub fn stages_dir(&self) -> PathBuf {
+        self.out.join("stages")
+    }
+}
+
+impl PipelineConfig {
+    /// The reference trajectory through the waypoints.
+    pub fn reference(&self) -> Result<lodestar_flight::ReferenceTrajectory> {
+        let points: Vec<nalgebra::Vector3<f64>> = self
+            .waypoints
+            .iter()
+            .map(|w| nalgebra::Vector3::new(w[0], w[1], w[2]))
+            .collect();
+        lodestar_flight::ReferenceTrajectory::through_waypoints(&points, self.speed).ok_or_else(
+            || anyhow::anyhow!("waypoints: no trajectory through them (repeated points?)"),
+        )
+    }
+
+    /// The motion model of eq. 2.
+    pub fn model(&self) -> lodestar_flight::MotionModel {
+        lodestar_flight::MotionModel {
+            dt: self.dt,
+            perturbation_sigma: self.perturbation_sigma,
+        }
+    }
+
+    /// The airframe's acceleration limits.
+    pub fn limits(&self) -> lodestar_flight::AccelerationLimits {
+        lodestar_flight::AccelerationLimits::symmetric(self.accel_limits[0], self.accel_limits[1])
+    }
+
+    /// A random generator for `purpose` at `tick`, the same in every process
+    /// and every instance: a successor or a restarted stage draws what its
+    /// predecessor would have drawn.
+    pub fn rng(&self, purpose: &str, tick: u64) -> rand::rngs::StdRng {
+        use rand::SeedableRng;
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ self.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        for b in purpose.bytes() {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+        h ^= tick.wrapping_mul(0xd6e8_feb8_6659_fd93);
+        rand::rngs::StdRng::seed_from_u64(h)
+    }
+}

@@ -1,0 +1,308 @@
+//! The event loop every stage runs, with hand-over and shutdown.
+//!
+//! A stage process sleeps in a WaitSet on the listeners of its inputs, its
+//! request topic and its hand-over topic, and wakes for the earliest of: an
+//! input, the stage's own timeout (the source's next tick), or housekeeping
+//! (every 100 ms: deliver history to late subscribers; every second: publish
+//! stats and write the histogram file). SIGINT and SIGTERM end the loop
+//! cleanly with the histograms written.
+//!
+//! Make before break: a successor starts with `--standby`, attaches every
+//! port and announces itself on the stats service as standby without touching
+//! its inputs. The launcher then asks the active instance to hand over; it
+//! finishes what it holds, publishes its state and the last tick it served on
+//! the hand-over topic, and exits. The successor takes the state and serves
+//! every input after that tick, so nothing is lost and nothing is served twice.
+//! After a crash the launcher sends the hand-over itself, from the state it
+//! saw last.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{anyhow, bail, Result};
+use clap::Args;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use lodestar_messages::{Handover, Role, StageRequest, Stamp, HANDOVER_STATE_LEN};
+
+use crate::bus::{Bus, Input, Output, Svc, Topic};
+use crate::clock::now_ns;
+use crate::config::PipelineConfig;
+use crate::metrics::Metrics;
+
+/// Housekeeping period: history for late subscribers, request checks.
+const HOUSEKEEPING_NS: u64 = 100_000_000;
+/// Stats and histogram file period.
+const REPORT_NS: u64 = 1_000_000_000;
+
+/// Command-line flags every stage process takes.
+#[derive(Args, Clone, Debug)]
+pub struct StageArgs {
+    /// The pipeline config the launcher wrote (`DIR/pipeline.json`).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// This process's instance number (the launcher counts them).
+    #[arg(long, default_value_t = 0)]
+    pub instance: u32,
+    /// Attach and wait for a hand-over instead of serving at once.
+    #[arg(long)]
+    pub standby: bool,
+}
+
+/// Whether the loop goes on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Flow {
+    /// Keep serving.
+    Continue,
+    /// The stage's work is done (the source at the end of the flight).
+    Finished,
+}
+
+/// What a stage's `step` gets: the bus, its recording and the config.
+pub struct Context<'a> {
+    /// The run's services.
+    pub bus: &'a Bus,
+    /// Latency recording and counters.
+    pub metrics: &'a mut Metrics,
+    /// The pipeline config.
+    pub config: &'a PipelineConfig,
+}
+
+/// A stage: the thin glue between its inputs, a library call and its outputs.
+pub trait Stage {
+    /// Serves whatever inputs are waiting; called after every wake-up.
+    fn step(&mut self, ctx: &mut Context) -> Result<Flow>;
+    /// The longest the loop may sleep before the next `step`, from `now_ns`.
+    fn timeout(&self, _now_ns: u64) -> Option<Duration> {
+        None
+    }
+    /// The last tick this stage served.
+    fn last_tick(&self) -> Option<u64>;
+    /// The state a successor needs (at most [`HANDOVER_STATE_LEN`] numbers).
+    fn handover_state(&self) -> Vec<f64>;
+    /// Takes over from a predecessor that served up to `last_tick`.
+    fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()>;
+    /// Connects late subscribers to every output (delivers history).
+    fn refresh(&self);
+    /// Stage-specific figures for the record.
+    fn extra(&self) -> serde_json::Value {
+        serde_json::Value::Null
+    }
+}
+
+/// A stage process's node, ports and recording.
+pub struct Harness {
+    name: String,
+    bus: Bus,
+    config: PipelineConfig,
+    metrics: Metrics,
+    listeners: Vec<Listener<Svc>>,
+    requests: Input<StageRequest>,
+    handovers: Input<Handover>,
+    handover_out: Output<Handover>,
+    stats: Output<StageStats>,
+    standby: bool,
+}
+
+use lodestar_messages::StageStats;
+
+/// Encodes "no tick yet" in a stamp.
+const NO_TICK: u64 = u64::MAX;
+
+impl Harness {
+    /// Opens the node and the control ports of stage `name`.
+    pub fn new(name: &str, args: &StageArgs) -> Result<Self> {
+        let config = PipelineConfig::load(&args.config)?;
+        let bus = Bus::new(&config.run, name, args.instance)?;
+        let metrics = Metrics::new(name, args.instance, config.tick_ns());
+        let mut listeners = Vec::new();
+        let requests_topic = Topic::Requests(name.to_string());
+        let handover_topic = Topic::Handover(name.to_string());
+        listeners.push(bus.listener(&requests_topic)?);
+        listeners.push(bus.listener(&handover_topic)?);
+        let requests = bus.input(requests_topic, 16)?;
+        let handovers = bus.input(handover_topic.clone(), 16)?;
+        let handover_out = bus.output(handover_topic)?;
+        let stats = bus.output(Topic::Stats)?;
+        Ok(Self {
+            name: name.to_string(),
+            bus,
+            config,
+            metrics,
+            listeners,
+            requests,
+            handovers,
+            handover_out,
+            stats,
+            standby: args.standby,
+        })
+    }
+
+    /// The run's services.
+    pub fn bus(&self) -> &Bus {
+        &self.bus
+    }
+
+    /// The pipeline config.
+    pub fn config(&self) -> &PipelineConfig {
+        &self.config
+    }
+
+    /// Wakes the loop whenever `topic` gets a sample.
+    pub fn wake_on(&mut self, topic: &Topic) -> Result<()> {
+        self.listeners.push(self.bus.listener(topic)?);
+        Ok(())
+    }
+
+    /// Runs `stage` until it finishes, is asked to leave, or a signal arrives.
+    pub fn run<S: Stage>(self, mut stage: S) -> Result<()> {
+        let Harness {
+            name,
+            bus,
+            config,
+            mut metrics,
+            listeners,
+            requests,
+            handovers,
+            handover_out,
+            stats,
+            mut standby,
+        } = self;
+        let me = bus.instance();
+        let waitset = WaitSetBuilder::new()
+            .create::<Svc>()
+            .map_err(|e| anyhow!("cannot create the WaitSet: {e:?}"))?;
+        let mut guards = Vec::with_capacity(listeners.len());
+        for l in &listeners {
+            guards.push(
+                waitset
+                    .attach_notification(l)
+                    .map_err(|e| anyhow!("cannot attach a listener: {e:?}"))?,
+            );
+        }
+        let dir = config.stages_dir();
+        let mut housekeeping_at = now_ns();
+        let mut report_at = now_ns();
+        let mut role = if standby { Role::Standby } else { Role::Active };
+        let mut first = true;
+        let outcome: Result<()> = loop {
+            let now = now_ns();
+            let mut wait_ns = housekeeping_at.saturating_sub(now);
+            if !standby {
+                if let Some(t) = stage.timeout(now) {
+                    wait_ns = wait_ns.min(t.as_nanos() as u64);
+                }
+            }
+            if !first {
+                let run = waitset
+                    .wait_and_process_once_with_timeout(
+                        |_| CallbackProgression::Continue,
+                        Duration::from_nanos(wait_ns),
+                    )
+                    .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
+                for l in &listeners {
+                    let _ = l.try_wait(|_| {});
+                }
+                if matches!(
+                    run,
+                    WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
+                ) {
+                    break Ok(());
+                }
+            }
+            first = false;
+
+            let mut leave = None;
+            for req in requests.drain(&mut metrics) {
+                if req.target_instance != me {
+                    continue;
+                }
+                match req.action {
+                    StageRequest::HAND_OVER => leave = Some(Some(req.successor)),
+                    _ => leave = Some(None),
+                }
+            }
+            if let Some(successor) = leave {
+                if let Some(successor) = successor {
+                    let state = stage.handover_state();
+                    if state.len() > HANDOVER_STATE_LEN {
+                        bail!("{name}: hand-over state of {} numbers", state.len());
+                    }
+                    let mut h = Handover {
+                        stamp: Stamp::new(me, stage.last_tick().unwrap_or(NO_TICK), 0),
+                        successor,
+                        state_len: state.len() as u32,
+                        ..Default::default()
+                    };
+                    h.state[..state.len()].copy_from_slice(&state);
+                    handover_out.send(h)?;
+                    let _ = stats.send(metrics.snapshot(Role::Leaving));
+                }
+                break Ok(());
+            }
+            if standby {
+                for h in handovers.drain(&mut metrics) {
+                    if h.successor == me {
+                        let last = (h.stamp.tick != NO_TICK).then_some(h.stamp.tick);
+                        stage.take_over(last, h.state())?;
+                        standby = false;
+                        role = Role::Active;
+                        let _ = stats.send(metrics.snapshot(role));
+                    }
+                }
+            } else {
+                // Hand-overs meant for others are read and ignored.
+                let _ = handovers.drain(&mut metrics);
+            }
+            if !standby {
+                let mut ctx = Context {
+                    bus: &bus,
+                    metrics: &mut metrics,
+                    config: &config,
+                };
+                match stage.step(&mut ctx) {
+                    Ok(Flow::Continue) => {}
+                    Ok(Flow::Finished) => break Ok(()),
+                    Err(e) => break Err(e),
+                }
+            }
+            let now = now_ns();
+            if now >= housekeeping_at {
+                housekeeping_at = now + HOUSEKEEPING_NS;
+                stage.refresh();
+                handover_out.refresh();
+            }
+            if now >= report_at {
+                report_at = now + REPORT_NS;
+                let _ = stats.send(metrics.snapshot(role));
+                if let Err(e) = metrics.record(stage.extra()).write(&dir) {
+                    metrics.note_error(&format!("{e:#}"));
+                }
+            }
+        };
+        drop(guards);
+        metrics.record(stage.extra()).write(&dir)?;
+        let _ = stats.send(metrics.snapshot(Role::Leaving));
+        outcome
+    }
+}
+
+/// Parses a stage's flags, runs `make` to build the stage on its harness, and
+/// runs it; errors are printed with the stage's name and exit with code 1.
+pub fn main_of<S: Stage>(name: &str, make: impl FnOnce(&mut Harness) -> Result<S>) {
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: StageArgs,
+    }
+    let cli = <Cli as clap::Parser>::parse();
+    let result = Harness::new(name, &cli.args).and_then(|mut h| {
+        let stage = make(&mut h)?;
+        h.run(stage)
+    });
+    if let Err(e) = result {
+        eprintln!("lodestar-{name}: error: {e:#}");
+        std::process::exit(1);
+    }
+}

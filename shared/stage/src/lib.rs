@@ -1,0 +1,18 @@
+//! The harness every lodestar stage process runs in (DESIGN.md's "What each
+//! stage reports"): the iceoryx2 node and services of a pipeline run, an
+//! event-driven loop on a WaitSet (no busy polling), hdrhistogram latency
+//! recording, periodic stats, make-before-break hand-over between two
+//! instances of a stage, and a clean exit on SIGINT and SIGTERM.
+
+pub mod bus;
+pub mod clock;
+pub mod config;
+pub mod harness;
+pub mod metrics;
+pub mod prior;
+
+pub use bus::{Bus, FrameInput, FrameOutput, Input, Output, Topic};
+pub use clock::now_ns;
+pub use config::{CameraConfig, Mode, PipelineConfig};
+pub use harness::{main_of, Context, Flow, Harness, Stage, StageArgs};
+pub use metrics::{Metrics, StageRecord};

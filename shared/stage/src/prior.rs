@@ -1,0 +1,86 @@
+//! The prediction the features and ransac stages are guided by: the filter's
+//! newest estimate carried forward to the frame's tick (paper sec. 5).
+
+use lodestar_geometry::{CameraPose, PosePrior};
+use lodestar_messages::EstimateMsg;
+use nalgebra::{Matrix3, Matrix6, Vector3};
+
+use crate::config::PipelineConfig;
+
+/// The pose prior for a frame at `tick` from `estimate` (of an earlier or the
+/// same tick): centre `X~` and its covariance `P~` predicted with constant
+/// velocity, the nadir attitude along the estimated heading, attitude
+/// uncertainty from the camera's jitter and the heading's uncertainty.
+pub fn pose_prior(config: &PipelineConfig, estimate: &EstimateMsg, tick: u64) -> PosePrior {
+    let p = Matrix6::from_fn(|i, j| estimate.p[i][j]);
+    let x = Vector3::new(estimate.x[0], estimate.x[1], estimate.x[2]);
+    let v = Vector3::new(estimate.x[3], estimate.x[4], estimate.x[5]);
+    let ahead = tick.saturating_sub(estimate.stamp.tick) as f64 * config.dt;
+    let centre = x + v * ahead;
+    // Cov(x + t v) = Pxx + t (Pxv + Pvx) + t² Pvv, plus the wind's random walk.
+    let pxx = p.fixed_view::<3, 3>(0, 0).into_owned();
+    let pxv = p.fixed_view::<3, 3>(0, 3).into_owned();
+    let pvv = p.fixed_view::<3, 3>(3, 3).into_owned();
+    let steps = ahead / config.dt;
+    let wind = config.perturbation_sigma.powi(2) * steps * ahead * ahead / 3.0;
+    let centre_covariance =
+        pxx + (pxv + pxv.transpose()) * ahead + pvv * ahead * ahead + Matrix3::identity() * wind;
+    let speed = v.x.hypot(v.y).max(1.0);
+    let heading = v.y.atan2(v.x);
+    let heading_sigma = (pvv[(0, 0)] + pvv[(1, 1)]).max(0.0).sqrt() / speed;
+    let jitter = config.camera.attitude_sigma;
+    let s = config.landmark_sigma;
+    PosePrior {
+        pose: CameraPose::looking_down(centre, heading),
+        centre_covariance: (centre_covariance + centre_covariance.transpose()) * 0.5,
+        landmark_covariance: Matrix3::from_diagonal(&Vector3::new(
+            s[0] * s[0],
+            s[1] * s[1],
+            s[2] * s[2],
+        )),
+        // Both enter as independent errors; the sum of variances, per axis.
+        attitude_sigma: (jitter * jitter + heading_sigma * heading_sigma)
+            .sqrt()
+            .min(0.5),
+        pixel_sigma: config.pixel_sigma,
+    }
+}
+
+/// An estimate message's 42 numbers (state, then covariance row-major), for hand-over.
+pub fn estimate_to_state(e: &EstimateMsg) -> Vec<f64> {
+    let mut s: Vec<f64> = e.x.to_vec();
+    s.extend(e.p.iter().flatten());
+    s
+}
+
+/// The inverse of [`estimate_to_state`], at `tick`.
+pub fn estimate_from_state(state: &[f64], tick: u64) -> Option<EstimateMsg> {
+    if state.len() < 42 {
+        return None;
+    }
+    let mut e = EstimateMsg::default();
+    e.stamp.version = lodestar_messages::VERSION;
+    e.stamp.tick = tick;
+    e.x.copy_from_slice(&state[..6]);
+    for i in 0..6 {
+        e.p[i].copy_from_slice(&state[6 + 6 * i..12 + 6 * i]);
+    }
+    Some(e)
+}
+
+/// The hand-over state of a stage whose only state is its prior: the
+/// estimate's 42 numbers and its tick (empty without one).
+pub fn prior_to_state(prior: Option<&EstimateMsg>) -> Vec<f64> {
+    prior.map_or_else(Vec::new, |p| {
+        let mut s = estimate_to_state(p);
+        s.push(p.stamp.tick as f64);
+        s
+    })
+}
+
+/// The inverse of [`prior_to_state`].
+pub fn prior_from_state(state: &[f64]) -> Option<EstimateMsg> {
+    (state.len() == 43)
+        .then(|| estimate_from_state(state, state[42] as u64))
+        .flatten()
+}
