@@ -462,7 +462,10 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
             .collect();
         for (stage, status) in died {
             let p = active.remove(&stage).expect("listed");
-            if stage == "source" && status.code() == Some(0) {
+            let handed_over = op.as_ref().is_some_and(|o| {
+                o.stage == stage && matches!(o.phase, Phase::HandingOver) && o.kind == "swap"
+            });
+            if stage == "source" && status.code() == Some(0) && !handed_over {
                 finished_at.get_or_insert(now_ns());
                 continue;
             }

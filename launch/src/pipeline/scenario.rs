@@ -40,12 +40,16 @@ pub struct ScenarioFile {
     pub detector: Option<String>,
     /// Most feature points a frame.
     pub max_features: Option<usize>,
+    /// Detect at the template's ground resolution.
+    pub match_resolution: Option<bool>,
     /// Pixel noise, px.
     pub pixel_sigma: Option<f64>,
     /// Map landmark errors, m.
     pub landmark_sigma: Option<[f64; 3]>,
     /// Most bearings a fix gives the filter.
     pub max_bearings: Option<usize>,
+    /// Factor on the bearings' angular noise.
+    pub bearing_sigma_scale: Option<f64>,
     /// PKF elevation form: range or paper.
     pub pkf_form: Option<String>,
     /// Render threads of the source.
@@ -90,11 +94,15 @@ pub fn default_config() -> PipelineConfig {
         camera: CameraConfig::default(),
         detector: "orb".into(),
         max_features: 1500,
+        match_resolution: true,
         pixel_sigma: 1.5,
         // Template features lifted through a 2 m DEM: about a pixel of the
         // 2 m template horizontally, the DEM's interpolation error vertically.
         landmark_sigma: [2.0, 2.0, 3.0],
         max_bearings: 8,
+        // Measured on the default scenario in lockstep (32 s, seed 1): 1, 2, 3, 4 give
+        // ANEES 9.9, 7.6, 6.9, 3.9 at about the same RMSE (14-15 m); see the report.
+        bearing_sigma_scale: 4.0,
         pkf_form: "range".into(),
         render_threads: 2,
         out: "out/run".into(),
@@ -128,9 +136,11 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
         map,
         detector,
         max_features,
+        match_resolution,
         pixel_sigma,
         landmark_sigma,
         max_bearings,
+        bearing_sigma_scale,
         pkf_form,
         render_threads,
         camera

@@ -8,16 +8,21 @@
 use anyhow::{bail, Context as _, Result};
 use lodestar_features::{Detector, DetectorKind};
 use lodestar_geometry::PinholeCamera;
-use lodestar_mapdb::{frame_correspondences, FrameMatchOptions, MapDatabase};
+use lodestar_mapdb::{match_frame, match_frame_guided, FrameMatchOptions, MapDatabase};
 use lodestar_messages::{CorrespondenceMsg, EstimateMsg, Matches, Stamp, MAX_CORRESPONDENCES};
 use lodestar_stage::bus::FrameInput;
-use lodestar_stage::prior::{pose_prior, prior_from_state, prior_to_state};
+use lodestar_stage::prior::{launch_estimate, pose_prior, prior_from_state, prior_to_state};
 use lodestar_stage::{main_of, now_ns, Context, Flow, Harness, Input, Output, Stage, Topic};
 use lodestar_world::World;
 
 struct Features {
     detector: Detector,
     map: MapDatabase,
+    world: World,
+    /// Ground size of a template pixel, m.
+    template_gsd: f64,
+    /// Detect at the template's ground resolution when the frame is finer.
+    match_resolution: bool,
     heights: (f64, f64),
     options: FrameMatchOptions,
     frames: FrameInput,
@@ -27,6 +32,7 @@ struct Features {
     last_tick: Option<u64>,
     frame_every: u64,
     unguided: u64,
+    scales: Vec<f64>,
 }
 
 impl Features {
@@ -56,14 +62,18 @@ impl Features {
             detector,
             heights: world.height_range(),
             map,
+            template_gsd: world.template.geo.pixel,
+            world,
+            match_resolution: config.match_resolution,
             options: FrameMatchOptions::default(),
             frames: bus.frame_input()?,
             estimates: bus.input(Topic::Estimates, 8)?,
             out: bus.output(Topic::Matches)?,
-            prior: None,
+            prior: launch_estimate(h.config()),
             last_tick: None,
             frame_every: config.frame_every as u64,
             unguided: 0,
+            scales: Vec::new(),
         })
     }
 }
@@ -95,16 +105,38 @@ impl Stage for Features {
             self.unguided += 1;
         }
         let size = (header.width as usize, header.height as usize);
-        let found = frame_correspondences(
-            &mut self.detector,
-            &self.map,
-            &camera,
-            frame.payload(),
-            size,
-            prior.as_ref(),
-            self.heights,
-            &self.options,
-        );
+        // The frame's ground resolution at the predicted height above the terrain.
+        let scale = match (&prior, self.match_resolution) {
+            (Some(p), true) => {
+                let c = p.pose.centre;
+                let ground = self.world.height(c.x, c.y).unwrap_or(self.heights.0);
+                let gsd = (c.z - ground).max(1.0) / fx.min(fy);
+                (gsd / self.template_gsd).clamp(0.4, 1.0)
+            }
+            _ => 1.0,
+        };
+        self.scales.push(scale);
+        let found = self
+            .detector
+            .detect_scaled(frame.payload(), size.0, size.1, scale)
+            .and_then(|features| {
+                let correspondences = match &prior {
+                    Some(p) => match_frame_guided(
+                        &self.map,
+                        &features,
+                        &camera,
+                        size,
+                        p,
+                        self.heights,
+                        &self.options,
+                    )?,
+                    None => match_frame(&self.map, &features, None, &self.options)?,
+                };
+                Ok(lodestar_mapdb::FrameMatches {
+                    features: features.len(),
+                    correspondences,
+                })
+            });
         drop(frame);
         let mut msg = Matches {
             stamp: Stamp::new(0, tick, header.stamp.capture_ns),
@@ -154,7 +186,8 @@ impl Stage for Features {
     }
 
     fn extra(&self) -> serde_json::Value {
-        serde_json::json!({"unguided_frames": self.unguided})
+        let mean_scale = self.scales.iter().sum::<f64>() / self.scales.len().max(1) as f64;
+        serde_json::json!({"unguided_frames": self.unguided, "mean_detection_scale": mean_scale})
     }
 }
 

@@ -41,6 +41,8 @@ struct PkfStage {
     early: Vec<Fix>,
     /// Ticks whose fix has been applied.
     applied: VecDeque<u64>,
+    /// The last tick the predecessor published (its fixes are in the hand-over estimate).
+    predecessor_served: Option<u64>,
     capture: VecDeque<(u64, u64)>,
     mode: Mode,
     fix_wait_ns: u64,
@@ -95,6 +97,7 @@ impl PkfStage {
             out: bus.output(Topic::Estimates)?,
             early: Vec::new(),
             applied: VecDeque::new(),
+            predecessor_served: None,
             capture: VecDeque::new(),
             mode: config.mode,
             fix_wait_ns: (FIX_WAIT * config.dt * 1e9) as u64,
@@ -184,8 +187,8 @@ impl PkfStage {
         if tick > timeline.current_tick() {
             return Ok(false); // keep it until its tick arrives
         }
-        if self.applied.contains(&tick) {
-            return Ok(true);
+        if self.applied.contains(&tick) || self.predecessor_served.is_some_and(|t| tick <= t) {
+            return Ok(true); // applied already, here or by the predecessor
         }
         if f.status() == Some(FixStatus::Ok) {
             let bearings: Vec<Bearing> = f
@@ -307,6 +310,13 @@ impl Stage for PkfStage {
             p: Matrix6::from_row_slice(&state[6..42]),
         };
         self.timeline = Some(Timeline::new(self.filter, estimate, tick, HISTORY));
+        let waiting = state.len() >= 45 && state[42] == 1.0;
+        // Waiting for its fix: that fix is still to be applied here.
+        self.predecessor_served = if waiting {
+            tick.checked_sub(1)
+        } else {
+            Some(tick)
+        };
         self.capture.push_back((tick, 0));
         if state.len() >= 45 {
             if state[42] == 1.0 {

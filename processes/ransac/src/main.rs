@@ -7,7 +7,7 @@
 use anyhow::Result;
 use lodestar_geometry::{estimate_pose, fix_bearings, PinholeCamera, PoseError, PoseOptions};
 use lodestar_messages::{BearingMsg, EstimateMsg, Fix, FixStatus, Matches, Stamp};
-use lodestar_stage::prior::{pose_prior, prior_from_state, prior_to_state};
+use lodestar_stage::prior::{launch_estimate, pose_prior, prior_from_state, prior_to_state};
 use lodestar_stage::{main_of, now_ns, Context, Flow, Harness, Input, Output, Stage, Topic};
 use nalgebra::{Vector2, Vector3};
 
@@ -34,7 +34,7 @@ impl Ransac {
             matches: bus.input(Topic::Matches, 1)?,
             estimates: bus.input(Topic::Estimates, 8)?,
             out: bus.output(Topic::Fixes)?,
-            prior: None,
+            prior: launch_estimate(h.config()),
             last_tick: None,
             frame_every,
             by_status: [0; 4],
@@ -101,8 +101,8 @@ impl Stage for Ransac {
                     &points,
                     &pose_fix.inliers,
                     config.max_bearings,
-                    config.pixel_sigma.max(pose_fix.rms_px),
-                    attitude_sigma,
+                    config.pixel_sigma.max(pose_fix.rms_px) * config.bearing_sigma_scale,
+                    attitude_sigma * config.bearing_sigma_scale,
                 );
                 fix.status = FixStatus::Ok as u32;
                 fix.inliers = pose_fix.inliers.len() as u32;

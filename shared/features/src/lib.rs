@@ -303,6 +303,31 @@ impl Detector {
         self.max_features
     }
 
+    /// Features of an image detected at `scale` (< 1 shrinks it first by area
+    /// averaging), their positions given in the full image's pixels. Matching a
+    /// frame finer than the map's template works better at the template's
+    /// ground resolution: ORB's pyramid only goes coarser from the image it is
+    /// given, and its descriptors change with scale.
+    pub fn detect_scaled(
+        &mut self,
+        image: &[u8],
+        width: usize,
+        height: usize,
+        scale: f64,
+    ) -> Result<Features, FeatureError> {
+        if !(scale > 0.0 && scale < 0.95) {
+            return self.detect(image, width, height);
+        }
+        let (small, w, h) = downscale(image, width, height, scale)?;
+        let mut f = self.detect(&small, w, h)?;
+        let (sx, sy) = (width as f64 / w as f64, height as f64 / h as f64);
+        for p in &mut f.points {
+            p.x = (p.x + 0.5) * sx - 0.5;
+            p.y = (p.y + 0.5) * sy - 0.5;
+        }
+        Ok(f)
+    }
+
     /// Features of an 8-bit gray image, `width * height` bytes row-major.
     pub fn detect(
         &mut self,
@@ -475,4 +500,92 @@ pub fn match_descriptors(
         });
     }
     Ok(out)
+}
+
+/// Shrinks an 8-bit gray image by `scale` (0 < scale <= 1) with area
+/// averaging: every output pixel is the mean of the input area it covers,
+/// partial pixels weighted by their covered fraction. Returns the image and
+/// its size.
+pub fn downscale(
+    image: &[u8],
+    width: usize,
+    height: usize,
+    scale: f64,
+) -> Result<(Vec<u8>, usize, usize), FeatureError> {
+    if image.len() != width * height {
+        return Err(FeatureError::ImageSize {
+            got: image.len(),
+            expected: width * height,
+            width,
+            height,
+        });
+    }
+    let w = ((width as f64 * scale).round() as usize).max(1);
+    let h = ((height as f64 * scale).round() as usize).max(1);
+    // Per output index: the input indices it covers and their weights.
+    let spans = |n_in: usize, n_out: usize| -> Vec<Vec<(usize, f32)>> {
+        let step = n_in as f64 / n_out as f64;
+        (0..n_out)
+            .map(|o| {
+                let (a, b) = (o as f64 * step, (o + 1) as f64 * step);
+                let mut v = Vec::new();
+                let mut i = a.floor() as usize;
+                while (i as f64) < b && i < n_in {
+                    let cover = (b.min(i as f64 + 1.0) - a.max(i as f64)) / step;
+                    if cover > 0.0 {
+                        v.push((i, cover as f32));
+                    }
+                    i += 1;
+                }
+                v
+            })
+            .collect()
+    };
+    let (cols, rows) = (spans(width, w), spans(height, h));
+    // Columns first, into f32 rows, then rows.
+    let mut tmp = vec![0f32; w * height];
+    for y in 0..height {
+        let src = &image[y * width..(y + 1) * width];
+        for (x, span) in cols.iter().enumerate() {
+            tmp[y * w + x] = span.iter().map(|&(i, c)| src[i] as f32 * c).sum();
+        }
+    }
+    let mut out = vec![0u8; w * h];
+    for (y, span) in rows.iter().enumerate() {
+        for x in 0..w {
+            let v: f32 = span.iter().map(|&(i, c)| tmp[i * w + x] * c).sum();
+            out[y * w + x] = v.round().clamp(0.0, 255.0) as u8;
+        }
+    }
+    Ok((out, w, h))
+}
+
+#[cfg(test)]
+mod downscale_tests {
+    use super::downscale;
+
+    #[test]
+    fn area_downscale_keeps_the_mean_and_halves_exactly() {
+        let (w, h) = (64, 48);
+        let image: Vec<u8> = (0..w * h).map(|i| ((i * 37) % 251) as u8).collect();
+        let (half, hw, hh) = downscale(&image, w, h, 0.5).unwrap();
+        assert_eq!((hw, hh), (32, 24));
+        // Each output pixel of a 2x shrink is the mean of its 2x2 block.
+        let block = |x: usize, y: usize| {
+            let s: u32 = [(0, 0), (1, 0), (0, 1), (1, 1)]
+                .iter()
+                .map(|(dx, dy)| image[(2 * y + dy) * w + 2 * x + dx] as u32)
+                .sum();
+            (s as f32 / 4.0).round() as u8
+        };
+        for y in 0..hh {
+            for x in 0..hw {
+                assert!((half[y * hw + x] as i32 - block(x, y) as i32).abs() <= 1);
+            }
+        }
+        let (small, sw, sh) = downscale(&image, w, h, 0.63).unwrap();
+        let mean = |v: &[u8]| v.iter().map(|&p| p as f64).sum::<f64>() / v.len() as f64;
+        assert_eq!((sw, sh), (40, 30));
+        assert!((mean(&small) - mean(&image)).abs() < 1.0);
+    }
 }

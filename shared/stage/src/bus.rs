@@ -137,6 +137,26 @@ impl Bus {
         (state.cleanups, state.failed_cleanups)
     }
 
+    /// Names of the dead nodes (crashed processes) of run `run` whose
+    /// resources are still in shared memory.
+    pub fn dead_nodes_of_run(run: &str) -> Result<Vec<String>> {
+        use iceoryx2::node::NodeView;
+        let prefix = format!("{run}-");
+        let mut dead = Vec::new();
+        Node::<Svc>::list(Config::global_config(), |state| {
+            if let NodeState::Dead(view) = state {
+                if let Some(d) = view.details() {
+                    if d.name().as_str().starts_with(&prefix) {
+                        dead.push(d.name().to_string());
+                    }
+                }
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| anyhow!("cannot list iceoryx2 nodes: {e:?}"))?;
+        Ok(dead)
+    }
+
     fn name(&self, topic: &Topic, suffix: &str) -> Result<ServiceName> {
         let text = format!("lodestar/{}/{}{}", self.run, topic.path(), suffix);
         text.as_str()

@@ -109,10 +109,16 @@ pub struct PipelineConfig {
     pub detector: String,
     /// Most feature points per frame.
     pub max_features: usize,
+    /// Shrink frames finer than the template to its ground resolution before detection.
+    pub match_resolution: bool,
     /// Pixel noise assumed by the gate and the bearing noise, px.
     pub pixel_sigma: f64,
     /// Map landmark errors, m.
     pub landmark_sigma: [f64; 3],
+    /// Factor on each bearing's angular standard deviation over what the fix's
+    /// own covariance says (the fix covariance is optimistic: inliers are
+    /// truncated at the threshold and the map's errors repeat between frames).
+    pub bearing_sigma_scale: f64,
     /// Most bearings of one fix given to the filter.
     pub max_bearings: usize,
     /// The PKF's elevation pseudo-measurement: `range` (default) or `paper` (eq. 6 as printed).
@@ -177,6 +183,12 @@ impl PipelineConfig {
                 "max_bearings = {}: must be within 1..={}",
                 self.max_bearings,
                 lodestar_messages::MAX_BEARINGS
+            );
+        }
+        if !(self.bearing_sigma_scale.is_finite() && self.bearing_sigma_scale >= 1.0) {
+            bail!(
+                "bearing_sigma_scale = {}: must be at least 1",
+                self.bearing_sigma_scale
             );
         }
         if !matches!(self.pkf_form.as_str(), "range" | "paper") {

@@ -46,6 +46,20 @@ pub fn pose_prior(config: &PipelineConfig, estimate: &EstimateMsg, tick: u64) ->
     }
 }
 
+/// What is known before the first fix: the launch point (the reference's
+/// start, where the flight begins) within the initial standard deviations.
+pub fn launch_estimate(config: &PipelineConfig) -> Option<EstimateMsg> {
+    let start = config.reference().ok()?.at_tick(0, config.dt);
+    let mut e = EstimateMsg::default();
+    e.stamp.version = lodestar_messages::VERSION;
+    e.x[..3].copy_from_slice(start.position.as_slice());
+    e.x[3..].copy_from_slice(start.velocity.as_slice());
+    for (i, s) in config.initial_sigma.iter().enumerate() {
+        e.p[i][i] = s * s;
+    }
+    Some(e)
+}
+
 /// An estimate message's 42 numbers (state, then covariance row-major), for hand-over.
 pub fn estimate_to_state(e: &EstimateMsg) -> Vec<f64> {
     let mut s: Vec<f64> = e.x.to_vec();

@@ -1,0 +1,477 @@
+//! The multi-process pipeline, started for real: `lodestar run` with its five
+//! stage processes over iceoryx2, in lockstep so that every run of a seed is
+//! the same flight. Swaps and crashes must not change that flight at all.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use lodestar_messages::{
+    Command as CommandMsg, CorrespondenceMsg, EstimateMsg, Fix, FixStatus, FrameHeader, Matches,
+    Stamp, Tick, Truth, MAX_CORRESPONDENCES,
+};
+use lodestar_stage::metrics::Metrics;
+use lodestar_stage::{Bus, Topic};
+use lodestar_tests::{binary, lodestar};
+use serde_json::Value;
+
+const STAGES: [&str; 5] = ["source", "features", "ransac", "pkf", "control"];
+
+/// The default world and its ORB map, built once for all tests of this file
+/// (and kept in `target/` for the next test run).
+fn default_world() -> (PathBuf, PathBuf) {
+    static BUILT: Mutex<()> = Mutex::new(());
+    let _guard = BUILT.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = binary("lodestar")
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/")
+        .join("lodestar-test-world");
+    let (world, map) = (dir.join("world"), dir.join("map.ldmap"));
+    if !world.join("world.json").exists() {
+        let out = lodestar(&[
+            "world",
+            "generate",
+            "--seed",
+            "1",
+            "--out",
+            world.to_str().unwrap(),
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    if !map.exists() {
+        let out = lodestar(&[
+            "map",
+            "build",
+            "--world",
+            world.to_str().unwrap(),
+            "--out",
+            map.to_str().unwrap(),
+            "--detector",
+            "orb",
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    (world, map)
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("lodestar-pipeline-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The default scenario over the shared test world.
+fn default_scenario(dir: &Path) -> PathBuf {
+    let (world, map) = default_world();
+    let path = dir.join("scenario.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "name = \"default\"\nworld = \"{}\"\nmap = \"{}\"\n",
+            world.display(),
+            map.display()
+        ),
+    )
+    .unwrap();
+    path
+}
+
+/// A unique run name, so that parallel tests never share services.
+fn run_name(test: &str) -> String {
+    format!("t{}-{test}", std::process::id())
+}
+
+fn run_command(scenario: &Path, out: &Path, run: &str, seconds: f64, extra: &[&str]) -> Command {
+    let mut cmd = Command::new(binary("lodestar"));
+    cmd.args(["run", "--mode", "lockstep", "--seed", "1", "--duration"])
+        .arg(seconds.to_string())
+        .arg("--scenario")
+        .arg(scenario)
+        .arg("--out")
+        .arg(out)
+        .arg("--run")
+        .arg(run)
+        .args(extra);
+    cmd
+}
+
+fn succeed(out: Output, what: &str) -> String {
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{what} failed:\n{stderr}");
+    stderr
+}
+
+fn report(out: &Path) -> Value {
+    let text = std::fs::read_to_string(out.join("report.json")).expect("report.json");
+    serde_json::from_str(&text).expect("report.json is JSON")
+}
+
+/// Per tick, the estimate's columns of `trace.csv` as written (bit-exact text).
+fn estimates(out: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(out.join("trace.csv")).expect("trace.csv");
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            format!("{},{}", f[0], f[10..19].join(","))
+        })
+        .collect()
+}
+
+fn num(v: &Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("{v} is not a number"))
+}
+
+#[test]
+fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
+    let dir = scratch("lockstep");
+    let scenario = default_scenario(&dir);
+    let seconds = 32.0; // 321 ticks
+    let (plain, swapped, crashed) = (dir.join("plain"), dir.join("swapped"), dir.join("crashed"));
+    let swaps: Vec<String> = STAGES
+        .iter()
+        .enumerate()
+        .flat_map(|(i, s)| ["--swap-at".to_string(), format!("{s}@{}", 40 + 40 * i)])
+        .collect();
+    let kills: Vec<String> = STAGES
+        .iter()
+        .enumerate()
+        .flat_map(|(i, s)| ["--kill-at".to_string(), format!("{s}@{}", 60 + 40 * i)])
+        .collect();
+    let swaps: Vec<&str> = swaps.iter().map(String::as_str).collect();
+    let kills: Vec<&str> = kills.iter().map(String::as_str).collect();
+    // The three flights at once: lockstep makes each the same whatever the load.
+    let mut children: Vec<_> = [
+        (&plain, run_name("plain"), &[][..]),
+        (&swapped, run_name("swapped"), &swaps[..]),
+        (&crashed, run_name("crashed"), &kills[..]),
+    ]
+    .into_iter()
+    .map(|(out, run, extra)| {
+        run_command(&scenario, out, &run, seconds, extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("lodestar run starts")
+    })
+    .collect();
+    let outputs: Vec<Output> = children
+        .drain(..)
+        .map(|c| c.wait_with_output().unwrap())
+        .collect();
+    for (o, what) in outputs
+        .into_iter()
+        .zip(["plain run", "run with swaps", "run with kills"])
+    {
+        succeed(o, what);
+    }
+
+    // The plain flight: every frame served by every stage, none lost, and the
+    // accuracy of the earlier issues' default scenario (bearing-only Monte
+    // Carlo: position RMSE 19.9 m over whole flights, closed-loop tracking
+    // RMSE 27 m) held with images in the loop.
+    let r = report(&plain);
+    assert_eq!(r["mode"], "lockstep");
+    assert_eq!(r["frames"], 321, "{r}");
+    assert_eq!(r["lost_frames"], 0, "{r}");
+    for s in STAGES {
+        let st = &r["stages"][s];
+        assert_eq!(st["count"], 321, "{s}: {st}");
+        assert_eq!(st["rejected_inputs"], 0, "{s}: {st}");
+        assert_eq!(st["dropped_inputs"], 0, "{s}: {st}");
+        for key in [
+            "p50_us",
+            "p90_us",
+            "p99_us",
+            "p999_us",
+            "max_us",
+            "deadline_us",
+            "deadline_misses",
+        ] {
+            assert!(st[key].is_number(), "{s}.{key} missing: {st}");
+        }
+    }
+    let a = &r["accuracy"];
+    assert!(num(&a["position_rmse_m"]) <= 20.0, "{a}");
+    assert!(num(&a["tracking_rmse_m"]) <= 27.0, "{a}");
+    assert!(num(&a["max_position_error_m"]) <= 60.0, "{a}");
+    // Most frames over the map give a fix (measured: 268 of 321).
+    assert!(num(&a["fixes"]) >= 0.7 * 321.0, "{a}");
+    assert!(num(&r["end_to_end"]["count"]) >= 321.0, "{r}");
+
+    // Swapped: five hand-overs, nothing lost, and the very same flight.
+    let s = report(&swapped);
+    let events = s["swaps"].as_array().expect("swaps");
+    assert_eq!(events.len(), 5, "{s}");
+    for e in events {
+        assert_eq!(e["lost_frames"], 0, "{e}");
+        assert_eq!(e["missed_deadlines"], 0, "{e}");
+    }
+    let done: Vec<&str> = events
+        .iter()
+        .map(|e| e["stage"].as_str().unwrap())
+        .collect();
+    assert_eq!(done, STAGES);
+    assert_eq!(s["lost_frames"], 0);
+    assert_eq!(
+        estimates(&swapped),
+        estimates(&plain),
+        "a swap changed the estimate"
+    );
+
+    // Crashed: each stage SIGKILLed once, restarted from the state the
+    // launcher saw last, the run completes, and again the same flight.
+    let c = report(&crashed);
+    let restarts = c["restarts"].as_array().expect("restarts");
+    assert_eq!(restarts.len(), 5, "{c}");
+    for e in restarts {
+        assert_eq!(e["cause"], "signal 9", "{e}");
+        assert!(e["lost_frames"].is_u64(), "{e}");
+    }
+    assert_eq!(c["frames"], 321);
+    assert_eq!(c["lost_frames"], 0, "lockstep loses nothing to a crash");
+    assert_eq!(
+        estimates(&crashed),
+        estimates(&plain),
+        "a crash changed the estimate"
+    );
+}
+
+/// Opens publishers on the run's services and sends one malformed message to
+/// each input service of each stage.
+fn inject_malformed(run: &str) {
+    let bus = Bus::new(run, "injector", 9999).expect("bus");
+    let bad = |tick| Stamp {
+        version: 999,
+        ..Stamp::new(0, tick, 0)
+    };
+    let ok = |tick| Stamp::new(0, tick, 0);
+    // Frames: a header that does not describe its payload.
+    let frames = bus.frame_output(640 * 480).unwrap();
+    let mut f = frames.loan(640 * 480).unwrap();
+    *f.user_header_mut() = FrameHeader {
+        stamp: ok(1),
+        width: 10,
+        height: 10,
+        intrinsics: [554.0, 554.0, 320.0, 240.0],
+    };
+    frames.send(f).unwrap();
+    // Ticks: NaN acceleration.
+    let ticks = bus.output::<Tick>(Topic::Ticks).unwrap();
+    ticks
+        .send_raw(Tick {
+            stamp: ok(1),
+            applied_accel: [f64::NAN, 0.0, 0.0],
+            ..Default::default()
+        })
+        .unwrap();
+    // Matches: more correspondences than the message holds.
+    let matches = bus.output::<Matches>(Topic::Matches).unwrap();
+    matches
+        .send_raw(Matches {
+            stamp: ok(1),
+            count: MAX_CORRESPONDENCES as u32 + 7,
+            correspondences: [CorrespondenceMsg::default(); MAX_CORRESPONDENCES],
+            ..Default::default()
+        })
+        .unwrap();
+    // Fixes: an unknown version.
+    let fixes = bus.output::<Fix>(Topic::Fixes).unwrap();
+    fixes
+        .send_raw(Fix {
+            stamp: bad(1),
+            status: FixStatus::Ok as u32,
+            ..Default::default()
+        })
+        .unwrap();
+    // Estimates: a negative variance (the features, ransac and control stages read them).
+    let estimates = bus.output::<EstimateMsg>(Topic::Estimates).unwrap();
+    let mut e = EstimateMsg {
+        stamp: ok(1),
+        ..Default::default()
+    };
+    e.p[0][0] = -4.0;
+    estimates.send_raw(e).unwrap();
+    // Commands: infinite acceleration.
+    let commands = bus.output::<CommandMsg>(Topic::Commands).unwrap();
+    commands
+        .send_raw(CommandMsg {
+            stamp: ok(1),
+            accel: [0.0, f64::INFINITY, 0.0],
+        })
+        .unwrap();
+}
+
+/// Waits until the run's truth reaches `tick`.
+fn wait_for_tick(run: &str, tick: u64, child: &mut std::process::Child) {
+    let bus = Bus::new(run, "watcher", 9998).expect("bus");
+    let truth = bus.input::<Truth>(Topic::Truth, 512).unwrap();
+    let mut metrics = Metrics::new("watcher", 0, 1);
+    let start = Instant::now();
+    loop {
+        if truth
+            .drain(&mut metrics)
+            .iter()
+            .any(|t| t.stamp.tick >= tick)
+        {
+            return;
+        }
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the run ended ({status}) before tick {tick}");
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(600),
+            "tick {tick} never came"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn malformed_messages_are_rejected_and_counted_while_stats_and_swap_work() {
+    let dir = scratch("malformed");
+    let scenario = default_scenario(&dir);
+    let out = dir.join("out");
+    let run = run_name("malformed");
+    let mut child = run_command(&scenario, &out, &run, 25.0, &[])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for_tick(&run, 30, &mut child);
+    inject_malformed(&run);
+
+    // The live table lists the five stages.
+    let stats = lodestar(&["stats", "--run", &run, "--once"]);
+    let table = succeed(stats.clone(), "lodestar stats");
+    let table = format!("{}{table}", String::from_utf8_lossy(&stats.stdout));
+    for s in STAGES {
+        assert!(table.contains(s), "{s} missing from:\n{table}");
+    }
+    // A swap through the command, while the flight goes on.
+    let swap = lodestar(&["swap", "ransac", "--run", &run]);
+    succeed(swap.clone(), "lodestar swap");
+    let answer: Value = serde_json::from_slice(&swap.stdout).expect("swap prints JSON");
+    assert!(
+        answer["took_over_at_tick"].as_u64().unwrap() >= 30,
+        "{answer}"
+    );
+
+    succeed(
+        child.wait_with_output().unwrap(),
+        "run with injected messages",
+    );
+    let r = report(&out);
+    // Each stage rejected what was meant for it and went on serving every frame.
+    let rejected = |s: &str| r["stages"][s]["rejected_inputs"].as_u64().unwrap();
+    assert!(rejected("source") >= 1, "commands: {r}");
+    assert!(rejected("features") >= 2, "frames and estimates: {r}");
+    assert!(rejected("ransac") >= 2, "matches and estimates: {r}");
+    assert!(rejected("pkf") >= 2, "ticks and fixes: {r}");
+    assert!(rejected("control") >= 1, "estimates: {r}");
+    let reasons = r["stages"]["features"]["rejections"].to_string();
+    assert!(reasons.contains("frame.width*height"), "{reasons}");
+    assert_eq!(r["frames"], 251);
+    assert_eq!(r["lost_frames"], 0, "{r}");
+    assert_eq!(r["stages"]["pkf"]["count"], 251, "{r}");
+    let swaps = r["swaps"].as_array().unwrap();
+    assert_eq!(swaps.len(), 1);
+    assert_eq!(swaps[0]["stage"], "ransac");
+    assert_eq!(swaps[0]["lost_frames"], 0);
+}
+
+#[test]
+fn a_run_after_a_crashed_run_starts_cleanly() {
+    use std::os::unix::process::CommandExt;
+    let dir = scratch("stale");
+    let scenario = default_scenario(&dir);
+    let run = run_name("stale");
+    // The whole pipeline, launcher and stages, killed at once: its shared
+    // memory and node records stay behind.
+    let mut child = run_command(&scenario, &dir.join("first"), &run, 60.0, &[])
+        .process_group(0)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_for_tick(&run, 10, &mut child);
+    // SAFETY: kill(2) on the process group we created.
+    unsafe { libc::kill(-(child.id() as i32), libc::SIGKILL) };
+    let _ = child.wait();
+    // What the crash left (another test's launcher may already have cleaned it up).
+    let left = Bus::dead_nodes_of_run(&run).unwrap();
+    eprintln!("left behind by the crash: {left:?}");
+    let out = dir.join("second");
+    succeed(
+        run_command(&scenario, &out, &run, 3.0, &[])
+            .output()
+            .unwrap(),
+        "the run after the crash",
+    );
+    assert_eq!(
+        Bus::dead_nodes_of_run(&run).unwrap(),
+        Vec::<String>::new(),
+        "stale nodes remain"
+    );
+    let r = report(&out);
+    assert_eq!(r["frames"], 31, "{r}");
+    assert_eq!(r["lost_frames"], 0);
+}
+
+#[test]
+fn bad_scenarios_and_flags_give_clear_errors() {
+    let dir = scratch("errors");
+    let typo = dir.join("typo.toml");
+    std::fs::write(&typo, "name = \"x\"\nwaypionts = [[0, 0, 1000]]\n").unwrap();
+    let out = lodestar(&[
+        "run",
+        "--scenario",
+        typo.to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("typo.toml") && err.contains("waypionts"),
+        "{err}"
+    );
+
+    let nothing = dir.join("nothing.toml");
+    std::fs::write(&nothing, "name = \"x\"\nworld = \"/no/such/world\"\n").unwrap();
+    let out = lodestar(&[
+        "run",
+        "--scenario",
+        nothing.to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("/no/such/world") && err.contains("missing"),
+        "{err}"
+    );
+
+    let out = lodestar(&["run", "--cores", "4096", "--out", dir.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("CPU 4096"), "{err}");
+
+    let out = lodestar(&["swap", "pkf", "--run", "nobody-runs-this", "--timeout", "1"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("nobody-runs-this"),
+        "{err}"
+    );
+}
