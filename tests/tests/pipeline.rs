@@ -249,8 +249,9 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
 }
 
 /// Opens publishers on the run's services and sends one malformed message to
-/// each input service of each stage.
-fn inject_malformed(run: &str) {
+/// each input service of each stage. The ports are returned: a sample whose
+/// publisher is gone may be withdrawn before a busy stage reads it.
+fn inject_malformed(run: &str) -> Box<dyn std::any::Any> {
     let bus = Bus::new(run, "injector", 9999).expect("bus");
     let bad = |tick| Stamp {
         version: 999,
@@ -311,6 +312,7 @@ fn inject_malformed(run: &str) {
             accel: [0.0, f64::INFINITY, 0.0],
         })
         .unwrap();
+    Box::new((bus, frames, ticks, matches, fixes, estimates, commands))
 }
 
 /// Waits until the run's truth reaches `tick`.
@@ -350,7 +352,7 @@ fn malformed_messages_are_rejected_and_counted_while_stats_and_swap_work() {
         .spawn()
         .unwrap();
     wait_for_tick(&run, 30, &mut child);
-    inject_malformed(&run);
+    let _injector = inject_malformed(&run);
 
     // The live table lists the five stages.
     let stats = lodestar(&["stats", "--run", &run, "--once"]);
@@ -474,4 +476,30 @@ fn bad_scenarios_and_flags_give_clear_errors() {
         !out.status.success() && err.contains("nobody-runs-this"),
         "{err}"
     );
+}
+
+#[test]
+fn sigint_stops_every_stage_cleanly_with_a_partial_report() {
+    let dir = scratch("sigint");
+    let scenario = default_scenario(&dir);
+    let run = run_name("sigint");
+    let out = dir.join("out");
+    let mut child = run_command(&scenario, &out, &run, 60.0, &[])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for_tick(&run, 20, &mut child);
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let stderr = succeed(child.wait_with_output().unwrap(), "the interrupted run");
+    assert!(stderr.contains("interrupted"), "{stderr}");
+    let r = report(&out);
+    let frames = r["frames"].as_u64().unwrap();
+    assert!((20..601).contains(&frames), "{r}");
+    // Every stage was asked to stop, wrote its histograms and left.
+    for s in STAGES {
+        assert!(r["stages"][s]["count"].as_u64().unwrap() >= 20, "{s}: {r}");
+    }
+    assert!(Bus::dead_nodes_of_run(&run).unwrap().is_empty());
 }

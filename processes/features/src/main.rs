@@ -11,7 +11,7 @@ use lodestar_geometry::PinholeCamera;
 use lodestar_mapdb::{match_frame, match_frame_guided, FrameMatchOptions, MapDatabase};
 use lodestar_messages::{CorrespondenceMsg, EstimateMsg, Matches, Stamp, MAX_CORRESPONDENCES};
 use lodestar_stage::bus::FrameInput;
-use lodestar_stage::prior::{launch_estimate, pose_prior, prior_from_state, prior_to_state};
+use lodestar_stage::prior::{pose_prior, Guide};
 use lodestar_stage::{main_of, now_ns, Context, Flow, Harness, Input, Output, Stage, Topic};
 use lodestar_world::World;
 
@@ -28,7 +28,7 @@ struct Features {
     frames: FrameInput,
     estimates: Input<EstimateMsg>,
     out: Output<Matches>,
-    prior: Option<EstimateMsg>,
+    prior: Guide,
     last_tick: Option<u64>,
     frame_every: u64,
     unguided: u64,
@@ -69,7 +69,7 @@ impl Features {
             frames: bus.frame_input()?,
             estimates: bus.input(Topic::Estimates, 8)?,
             out: bus.output(Topic::Matches)?,
-            prior: launch_estimate(h.config()),
+            prior: Guide::new(h.config()),
             last_tick: None,
             frame_every: config.frame_every as u64,
             unguided: 0,
@@ -80,11 +80,7 @@ impl Features {
 
 impl Stage for Features {
     fn step(&mut self, ctx: &mut Context) -> Result<Flow> {
-        for e in self.estimates.drain(ctx.metrics) {
-            if self.prior.is_none_or(|p| e.stamp.tick >= p.stamp.tick) {
-                self.prior = Some(e);
-            }
-        }
+        self.prior.update(self.estimates.drain(ctx.metrics));
         let Some(frame) = self.frames.latest(ctx.metrics) else {
             return Ok(Flow::Continue);
         };
@@ -100,7 +96,10 @@ impl Stage for Features {
         }
         let [fx, fy, cx, cy] = header.intrinsics;
         let camera = PinholeCamera::new(fx, fy, cx, cy);
-        let prior = self.prior.map(|e| pose_prior(ctx.config, &e, tick));
+        let prior = self
+            .prior
+            .estimate()
+            .map(|e| pose_prior(ctx.config, e, tick));
         if prior.is_none() {
             self.unguided += 1;
         }
@@ -141,7 +140,7 @@ impl Stage for Features {
         let mut msg = Matches {
             stamp: Stamp::new(0, tick, header.stamp.capture_ns),
             guided: prior.is_some() as u8,
-            prior_tick: self.prior.map_or(u64::MAX, |p| p.stamp.tick),
+            prior_tick: self.prior.estimate().map_or(u64::MAX, |p| p.stamp.tick),
             ..Default::default()
         };
         match found {
@@ -172,12 +171,12 @@ impl Stage for Features {
     }
 
     fn handover_state(&self) -> Vec<f64> {
-        prior_to_state(self.prior.as_ref())
+        self.prior.to_state()
     }
 
     fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()> {
         self.last_tick = last_tick;
-        self.prior = prior_from_state(state).or(self.prior);
+        self.prior.restore(state);
         Ok(())
     }
 

@@ -5,9 +5,11 @@
 //! Every frame gets an answer, a failed one with its reason.
 
 use anyhow::Result;
-use lodestar_geometry::{estimate_pose, fix_bearings, PinholeCamera, PoseError, PoseOptions};
+use lodestar_geometry::{
+    estimate_pose, fix_bearings, FixNoise, PinholeCamera, PoseError, PoseOptions,
+};
 use lodestar_messages::{BearingMsg, EstimateMsg, Fix, FixStatus, Matches, Stamp};
-use lodestar_stage::prior::{launch_estimate, pose_prior, prior_from_state, prior_to_state};
+use lodestar_stage::prior::{pose_prior, Guide};
 use lodestar_stage::{main_of, now_ns, Context, Flow, Harness, Input, Output, Stage, Topic};
 use nalgebra::{Vector2, Vector3};
 
@@ -16,7 +18,7 @@ struct Ransac {
     matches: Input<Matches>,
     estimates: Input<EstimateMsg>,
     out: Output<Fix>,
-    prior: Option<EstimateMsg>,
+    prior: Guide,
     last_tick: Option<u64>,
     frame_every: u64,
     by_status: [u64; 4],
@@ -34,7 +36,7 @@ impl Ransac {
             matches: bus.input(Topic::Matches, 1)?,
             estimates: bus.input(Topic::Estimates, 8)?,
             out: bus.output(Topic::Fixes)?,
-            prior: launch_estimate(h.config()),
+            prior: Guide::new(h.config()),
             last_tick: None,
             frame_every,
             by_status: [0; 4],
@@ -54,11 +56,7 @@ fn status_of(e: &PoseError) -> FixStatus {
 
 impl Stage for Ransac {
     fn step(&mut self, ctx: &mut Context) -> Result<Flow> {
-        for e in self.estimates.drain(ctx.metrics) {
-            if self.prior.is_none_or(|p| e.stamp.tick >= p.stamp.tick) {
-                self.prior = Some(e);
-            }
-        }
+        self.prior.update(self.estimates.drain(ctx.metrics));
         let Some(sample) = self.matches.latest(ctx.metrics) else {
             return Ok(Flow::Continue);
         };
@@ -78,7 +76,7 @@ impl Stage for Ransac {
         drop(sample);
 
         let config = ctx.config;
-        let prior = self.prior.map(|e| pose_prior(config, &e, tick));
+        let prior = self.prior.estimate().map(|e| pose_prior(config, e, tick));
         let mut options = PoseOptions::default();
         // The same draws in every run with this seed, whichever instance serves the frame.
         options.ransac.seed = config.seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15);
@@ -94,15 +92,18 @@ impl Stage for Ransac {
                     .map_or(config.camera.attitude_sigma, |c| {
                         (c.fixed_view::<3, 3>(0, 0).trace() / 3.0).max(0.0).sqrt()
                     });
+                let noise = FixNoise {
+                    pixel_sigma: config.pixel_sigma.max(pose_fix.rms_px)
+                        * config.bearing_sigma_scale,
+                    attitude_sigma: attitude_sigma * config.bearing_sigma_scale,
+                };
                 let bearings = fix_bearings(
                     &self.camera,
                     &pose_fix.pose,
-                    &pixels,
-                    &points,
+                    (&pixels, &points),
                     &pose_fix.inliers,
                     config.max_bearings,
-                    config.pixel_sigma.max(pose_fix.rms_px) * config.bearing_sigma_scale,
-                    attitude_sigma * config.bearing_sigma_scale,
+                    noise,
                 );
                 fix.status = FixStatus::Ok as u32;
                 fix.inliers = pose_fix.inliers.len() as u32;
@@ -140,12 +141,12 @@ impl Stage for Ransac {
     }
 
     fn handover_state(&self) -> Vec<f64> {
-        prior_to_state(self.prior.as_ref())
+        self.prior.to_state()
     }
 
     fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()> {
         self.last_tick = last_tick;
-        self.prior = prior_from_state(state).or(self.prior);
+        self.prior.restore(state);
         Ok(())
     }
 

@@ -101,7 +101,7 @@ impl Source {
             tick_out: bus.output(Topic::Ticks)?,
             truth_out: bus.output(Topic::Truth)?,
             commands: bus.input(Topic::Commands, 64)?,
-            config: config,
+            config,
         })
     }
 
@@ -118,7 +118,7 @@ impl Source {
         self.capture_ns = start;
         let tick = self.tick;
         let stamp = Stamp::new(0, tick, self.capture_ns);
-        let has_frame = camera_on && tick % self.frame_every == 0;
+        let has_frame = camera_on && tick.is_multiple_of(self.frame_every);
         self.tick_out.send(Tick {
             stamp,
             applied_accel: applied.into(),
@@ -265,13 +265,18 @@ impl Stage for Source {
         s.push(self.held.1.map_or(-1.0, |t| t as f64));
         s.push(self.misses as f64);
         s.push(self.origin_ns as f64);
+        // The command for the current tick, if it came before the hand-over.
+        match self.answer {
+            Some(a) => s.extend([1.0, a.x, a.y, a.z]),
+            None => s.extend([0.0; 4]),
+        }
         s
     }
 
     fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()> {
         anyhow::ensure!(
-            state.len() == 13,
-            "source hand-over state has {} numbers, expected 13",
+            state.len() == 13 || state.len() == 17,
+            "source hand-over state has {} numbers, expected 13 or 17",
             state.len()
         );
         self.tick = last_tick.unwrap_or(state[0] as u64);
@@ -282,6 +287,9 @@ impl Stage for Source {
         );
         self.misses = state[11] as u64;
         self.origin_ns = state[12] as u64;
+        if state.len() == 17 && state[13] == 1.0 {
+            self.answer = Some(Vector3::new(state[14], state[15], state[16]));
+        }
         self.started = true;
         self.sent_at_ns = now_ns();
         Ok(())

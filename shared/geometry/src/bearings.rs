@@ -49,19 +49,30 @@ pub fn tangent_sigmas(d: &Vector3<f64>, sigma: f64) -> [f64; 2] {
     [var[0].sqrt().min(1e6), var[1].sqrt().min(1e6)]
 }
 
+/// The errors of a fix that its bearings inherit.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FixNoise {
+    /// Pixel noise, px.
+    pub pixel_sigma: f64,
+    /// The fix's attitude error, rad per axis.
+    pub attitude_sigma: f64,
+}
+
 /// Up to `max` bearings to the `inliers` of a fix `pose`, spread around the
-/// image (every k-th by angle about the principal point). `pixel_sigma` is the
-/// pixel noise (px), `attitude_sigma` the fix's attitude error (rad per axis).
+/// image (every k-th by angle about the principal point), with the tangent
+/// noise that `noise` gives them.
 pub fn fix_bearings(
     camera: &PinholeCamera,
     pose: &CameraPose,
-    pixels: &[nalgebra::Vector2<f64>],
-    points: &[Vector3<f64>],
+    (pixels, points): (&[nalgebra::Vector2<f64>], &[Vector3<f64>]),
     inliers: &[usize],
     max: usize,
-    pixel_sigma: f64,
-    attitude_sigma: f64,
+    noise: FixNoise,
 ) -> Vec<FixBearing> {
+    let FixNoise {
+        pixel_sigma,
+        attitude_sigma,
+    } = noise;
     let mut order: Vec<usize> = inliers.to_vec();
     order.sort_by(|&a, &b| {
         let angle = |i: usize| (pixels[i].y - camera.cy).atan2(pixels[i].x - camera.cx);
@@ -157,7 +168,11 @@ mod tests {
             .map(|p| camera.project(&pose, p).unwrap())
             .collect();
         let inliers: Vec<usize> = (0..points.len()).collect();
-        let b = fix_bearings(&camera, &pose, &pixels, &points, &inliers, 8, 1.0, 0.0);
+        let noise = FixNoise {
+            pixel_sigma: 1.0,
+            attitude_sigma: 0.0,
+        };
+        let b = fix_bearings(&camera, &pose, (&pixels, &points), &inliers, 8, noise);
         assert_eq!(b.len(), 8);
         for bearing in &b {
             let d = bearing.landmark - pose.centre;

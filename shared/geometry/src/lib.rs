@@ -30,7 +30,7 @@ pub mod ransac;
 pub mod refine;
 
 pub use absolute_pose::{estimate_pose, PoseFix, PoseOptions};
-pub use bearings::{fix_bearings, tangent_sigmas, FixBearing};
+pub use bearings::{fix_bearings, tangent_sigmas, FixBearing, FixNoise};
 pub use camera::{azimuth_elevation, PinholeCamera};
 pub use error::PoseError;
 pub use gate::PosePrior;

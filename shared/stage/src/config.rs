@@ -194,7 +194,8 @@ impl PipelineConfig {
         if !matches!(self.pkf_form.as_str(), "range" | "paper") {
             bail!("pkf_form '{}': expected range or paper", self.pkf_form);
         }
-        if !(self.pixel_sigma > 0.0) || self.landmark_sigma.iter().any(|s| !(*s > 0.0)) {
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !positive(self.pixel_sigma) || !self.landmark_sigma.iter().all(|s| positive(*s)) {
             bail!("pixel_sigma and landmark_sigma must be positive");
         }
         Ok(())

@@ -198,7 +198,7 @@ fn encode(h: &Histogram<u64>) -> String {
 
 /// Decodes a histogram written by [`StageRecord`].
 pub fn decode(hex: &str) -> Result<Histogram<u64>> {
-    if hex.len() % 2 != 0 {
+    if !hex.len().is_multiple_of(2) {
         return Err(anyhow!("histogram text has an odd length"));
     }
     let bytes = (0..hex.len())

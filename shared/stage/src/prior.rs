@@ -98,3 +98,45 @@ pub fn prior_from_state(state: &[f64]) -> Option<EstimateMsg> {
         .then(|| estimate_from_state(state, state[42] as u64))
         .flatten()
 }
+
+/// The newest estimate a guided stage (features, ransac) steers by: the
+/// launch estimate until the filter's first one arrives.
+#[derive(Clone, Copy, Debug)]
+pub struct Guide {
+    estimate: Option<EstimateMsg>,
+}
+
+impl Guide {
+    /// Starts from the launch point.
+    pub fn new(config: &PipelineConfig) -> Self {
+        Self {
+            estimate: launch_estimate(config),
+        }
+    }
+
+    /// Takes the newest of `estimates`.
+    pub fn update(&mut self, estimates: impl IntoIterator<Item = EstimateMsg>) {
+        for e in estimates {
+            if self.estimate.is_none_or(|p| e.stamp.tick >= p.stamp.tick) {
+                self.estimate = Some(e);
+            }
+        }
+    }
+
+    /// The estimate, if any.
+    pub fn estimate(&self) -> Option<&EstimateMsg> {
+        self.estimate.as_ref()
+    }
+
+    /// The hand-over state ([`prior_to_state`]).
+    pub fn to_state(&self) -> Vec<f64> {
+        prior_to_state(self.estimate.as_ref())
+    }
+
+    /// Takes a predecessor's state; keeps its own when the state is empty.
+    pub fn restore(&mut self, state: &[f64]) {
+        if let Some(e) = prior_from_state(state) {
+            self.estimate = Some(e);
+        }
+    }
+}
