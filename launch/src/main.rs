@@ -1,6 +1,7 @@
 //! `lodestar`: the command people use. `main` only parses flags and dispatches;
 //! each subcommand lives in its own module.
 
+mod bench_cmd;
 mod correspondences_csv;
 mod demo;
 mod map_cmd;
@@ -39,6 +40,8 @@ enum Command {
     Stats(pipeline::stats_cmd::StatsArgs),
     /// Replace one stage of a running pipeline with a new process (make before break).
     Swap(pipeline::swap_cmd::SwapArgs),
+    /// The pipeline's benchmarks: transport, per-stage latency, the deadline study.
+    Bench(bench_cmd::BenchArgs),
 }
 
 fn main() {
@@ -52,6 +55,7 @@ fn main() {
         Command::Run(args) => pipeline::run_cmd::run(&args),
         Command::Stats(args) => pipeline::stats_cmd::run(&args),
         Command::Swap(args) => pipeline::swap_cmd::run(&args),
+        Command::Bench(args) => bench_cmd::run(&args),
     };
     if let Err(err) = result {
         eprintln!("lodestar: error: {err:#}");

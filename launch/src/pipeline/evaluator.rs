@@ -28,6 +28,8 @@ pub struct TickRecord {
     pub estimate: Option<([f64; 6], [[f64; 3]; 3])>,
     /// A command went out for this tick.
     pub commanded: bool,
+    /// Capture to command publish, ns.
+    pub e2e_ns: Option<u64>,
 }
 
 /// Everything recorded, by tick.
@@ -94,7 +96,10 @@ impl Trace {
 
     /// Records a command.
     pub fn command(&mut self, c: &Command) {
-        self.ticks.entry(c.stamp.tick).or_default().commanded = true;
+        let r = self.ticks.entry(c.stamp.tick).or_default();
+        r.commanded = true;
+        r.e2e_ns
+            .get_or_insert(c.stamp.publish_ns.saturating_sub(c.stamp.capture_ns));
         if self
             .last_command
             .is_none_or(|l| c.stamp.tick >= l.stamp.tick)
@@ -155,6 +160,24 @@ impl Trace {
             );
         }
         std::fs::write(path, out)
+    }
+
+    /// Whether the end-to-end latency stayed bounded: the mean over the last
+    /// quarter of the ticks is within 25% (plus 2 ms) of the first quarter's.
+    /// Growing queues would show as a rising latency.
+    pub fn latency_bounded(&self) -> Option<bool> {
+        let e: Vec<f64> = self
+            .ticks
+            .values()
+            .filter_map(|r| r.e2e_ns)
+            .map(|v| v as f64)
+            .collect();
+        let q = e.len() / 4;
+        if q < 5 {
+            return None;
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        Some(mean(&e[e.len() - q..]) <= 1.25 * mean(&e[..q]) + 2e6)
     }
 
     /// Frames captured.

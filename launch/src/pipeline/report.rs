@@ -195,6 +195,7 @@ pub fn build(
         "swaps": event_json("swap"),
         "restarts": event_json("restart"),
         "lost_frames": lost,
+        "latency_bounded": trace.latency_bounded(),
         "ticks": ticks_flown,
         "fix_status": by_status,
         "wall_s": finite(wall_s),

@@ -55,6 +55,10 @@ pub struct RunArgs {
     /// SIGKILL STAGE once the flight reaches TICK (STAGE@TICK, repeatable): a crash the launcher must recover from.
     #[arg(long = "kill-at", value_parser = parse_at)]
     pub kill_at: Vec<(String, u64)>,
+    /// Lockstep: also keep to the tick's wall-clock rate (each stage then serves
+    /// one input at a time at the nominal rate: the per-stage benchmark).
+    #[arg(long)]
+    pub paced: bool,
     /// Build the world and the map first if they are missing.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub build_missing: bool,
@@ -141,6 +145,10 @@ fn prepare(args: &RunArgs) -> Result<PipelineConfig> {
     let mut config = resolve(file)?;
     config.run = args.run.clone();
     config.mode = args.mode;
+    if args.paced && args.mode != Mode::Lockstep {
+        bail!("--paced applies to --mode lockstep only");
+    }
+    config.paced = args.paced;
     config.seed = args.seed;
     config.out =
         std::path::absolute(&args.out).with_context(|| format!("--out {}", args.out.display()))?;

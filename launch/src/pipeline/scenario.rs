@@ -75,6 +75,7 @@ pub fn default_config() -> PipelineConfig {
         run: "default".into(),
         scenario: "default".into(),
         mode: Mode::Realtime,
+        paced: false,
         seed: 1,
         dt: s.dt,
         frame_every: s.frame_every as u32,

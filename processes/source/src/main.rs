@@ -29,6 +29,7 @@ struct Source {
     reference: ReferenceTrajectory,
     uav: TrueUav,
     mode: Mode,
+    paced: bool,
     dt: f64,
     tick_ns: u64,
     ticks: u64,
@@ -82,6 +83,7 @@ impl Source {
             reference,
             uav,
             mode: config.mode,
+            paced: config.paced,
             dt: config.dt,
             tick_ns: config.tick_ns(),
             ticks: config.ticks,
@@ -211,7 +213,8 @@ impl Stage for Source {
         let now = now_ns();
         match self.mode {
             Mode::Lockstep => {
-                if self.answer.is_some() {
+                let slot = self.origin_ns + (self.tick + 1) * self.tick_ns;
+                if self.answer.is_some() && (!self.paced || now >= slot) {
                     if self.tick + 1 >= self.ticks {
                         return Ok(Flow::Finished);
                     }
@@ -249,7 +252,13 @@ impl Stage for Source {
                 Duration::from_nanos(due.saturating_sub(now))
             }
             Mode::Lockstep => {
-                Duration::from_nanos((self.sent_at_ns + RESEND_NS).saturating_sub(now))
+                let resend = (self.sent_at_ns + RESEND_NS).saturating_sub(now);
+                let slot = (self.origin_ns + (self.tick + 1) * self.tick_ns).saturating_sub(now);
+                Duration::from_nanos(if self.paced && self.answer.is_some() {
+                    slot
+                } else {
+                    resend
+                })
             }
         })
     }

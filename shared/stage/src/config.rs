@@ -79,6 +79,10 @@ pub struct PipelineConfig {
     pub scenario: String,
     /// Tick pacing.
     pub mode: Mode,
+    /// Lockstep only: also wait for each tick's wall-clock slot, so that the
+    /// stages see their inputs at the nominal rate, one stage at a time.
+    #[serde(default)]
+    pub paced: bool,
     /// Seed of the wind, the camera jitter, the initial error and RANSAC.
     pub seed: u64,
     /// Tick, s.

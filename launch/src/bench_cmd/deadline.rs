@@ -1,0 +1,228 @@
+//! The two-core deadline study: the whole pipeline in realtime, pinned to
+//! cores 0 and 1, at 10, 20 and 30 Hz; then on one core; then at 10 Hz with a
+//! CPU hog on core 1. Per case: deadline misses, dropped frames, end-to-end
+//! and per-stage percentiles, and whether the latency stayed bounded.
+//! Writes `deadline.json`, the table and `deadline.png`.
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+
+use anyhow::{Context, Result};
+use clap::Args;
+use hdrhistogram::Histogram;
+use lodestar_plots::{write_png, Panel, Series, Style};
+use serde_json::{json, Value};
+
+use super::pin_thread;
+use super::stages::run_pipeline;
+use crate::pipeline::report::merge;
+use crate::pipeline::supervisor::STAGES;
+
+/// `lodestar bench deadline`
+#[derive(Args, Clone, Debug)]
+pub struct DeadlineArgs {
+    /// Seconds of flight per case.
+    #[arg(long, default_value_t = 40.0)]
+    pub seconds: f64,
+    /// Output folder.
+    #[arg(long, default_value = "out/bench")]
+    pub out: PathBuf,
+}
+
+/// A CPU hog pinned to core 1: spins until killed (the adversary of the study).
+pub fn hog() -> Result<()> {
+    pin_thread(1);
+    let mut x = 0u64;
+    loop {
+        x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+    }
+}
+
+struct Case {
+    name: &'static str,
+    rate_hz: f64,
+    cores: Vec<usize>,
+    hog: bool,
+}
+
+fn start_hog() -> Result<Child> {
+    Command::new(std::env::current_exe()?)
+        .args(["bench", "hog"])
+        .stdout(Stdio::null())
+        .spawn()
+        .context("starting the CPU hog")
+}
+
+/// Runs the study.
+pub fn run(args: &DeadlineArgs) -> Result<()> {
+    let cases = [
+        Case {
+            name: "2cores-10hz",
+            rate_hz: 10.0,
+            cores: vec![0, 1],
+            hog: false,
+        },
+        Case {
+            name: "2cores-20hz",
+            rate_hz: 20.0,
+            cores: vec![0, 1],
+            hog: false,
+        },
+        Case {
+            name: "2cores-30hz",
+            rate_hz: 30.0,
+            cores: vec![0, 1],
+            hog: false,
+        },
+        Case {
+            name: "1core-10hz",
+            rate_hz: 10.0,
+            cores: vec![0],
+            hog: false,
+        },
+        Case {
+            name: "2cores-10hz-hog",
+            rate_hz: 10.0,
+            cores: vec![0, 1],
+            hog: true,
+        },
+    ];
+    std::fs::create_dir_all(&args.out)?;
+    let mut results = Vec::new();
+    let mut curves = Vec::new();
+    for case in &cases {
+        let dir = args.out.join(format!("deadline-{}", case.name));
+        std::fs::create_dir_all(&dir)?;
+        // The default scenario at this rate; the wind keeps its strength per second.
+        let dt = 1.0 / case.rate_hz;
+        let scenario = dir.join("scenario.toml");
+        std::fs::write(
+            &scenario,
+            format!(
+                "name = \"default\"\ndt = {dt}\nperturbation_sigma = {}\n",
+                0.1 * (dt / 0.1f64).sqrt()
+            ),
+        )?;
+        let mut hog = if case.hog { Some(start_hog()?) } else { None };
+        let cores = case
+            .cores
+            .iter()
+            .map(|c| c.to_string())
+            .collect::<Vec<_>>()
+            .join(",");
+        let report = run_pipeline(
+            &[
+                "--scenario".into(),
+                scenario.display().to_string(),
+                "--duration".into(),
+                args.seconds.to_string(),
+                "--cores".into(),
+                cores,
+                "--run".into(),
+                format!("bench-{}-{}", case.name, std::process::id()),
+            ],
+            &dir,
+        );
+        if let Some(h) = hog.as_mut() {
+            let _ = h.kill();
+            let _ = h.wait();
+        }
+        let report = report?;
+        let e = &report["end_to_end"];
+        let f = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+        let period_us = 1e6 / case.rate_hz;
+        let per_stage: serde_json::Map<String, Value> = STAGES
+            .iter()
+            .map(|s| {
+                let v = &report["stages"][*s];
+                (
+                    s.to_string(),
+                    json!({"p50_us": f(v, "p50_us"), "p99_us": f(v, "p99_us"), "max_us": f(v, "max_us"),
+                           "dropped_inputs": v["dropped_inputs"], "deadline_misses": v["deadline_misses"]}),
+                )
+            })
+            .collect();
+        let result = json!({
+            "name": case.name,
+            "rate_hz": case.rate_hz,
+            "cores": case.cores,
+            "hog": case.hog,
+            "deadline_misses": report["end_to_end"]["deadline_misses"],
+            "dropped_frames": report["lost_frames"],
+            "e2e_p50_us": f(e, "p50_us"),
+            "e2e_p99_us": f(e, "p99_us"),
+            "e2e_max_us": f(e, "max_us"),
+            "e2e_p99_within_two_periods": f(e, "p99_us") <= 2.0 * period_us,
+            "latency_bounded": report["latency_bounded"],
+            "frames": report["frames"],
+            "stages": per_stage,
+        });
+        println!(
+            "{:<16} {:>5} Hz cores {:<5} hog {:<5} misses {:>4} dropped {:>4} e2e p50 {:>6.1} ms p99 {:>6.1} ms max {:>6.1} ms bounded {}",
+            case.name,
+            case.rate_hz,
+            format!("{:?}", case.cores),
+            case.hog,
+            result["deadline_misses"],
+            result["dropped_frames"],
+            f(e, "p50_us") / 1e3,
+            f(e, "p99_us") / 1e3,
+            f(e, "max_us") / 1e3,
+            result["latency_bounded"]
+        );
+        if let Some(m) = merge(&dir.join("stages"))?.get("control") {
+            curves.push((case.name, m.since_capture.clone()));
+        }
+        results.push(result);
+    }
+    let max_rate = results
+        .iter()
+        .filter(|r| r["cores"] == json!([0, 1]) && !r["hog"].as_bool().unwrap_or(true))
+        .filter(|r| r["deadline_misses"] == 0)
+        .map(|r| r["rate_hz"].as_f64().unwrap_or(0.0))
+        .fold(0.0, f64::max);
+    let out = json!({"cases": results, "max_zero_miss_rate_hz": max_rate, "seconds_per_case": args.seconds});
+    let path = args.out.join("deadline.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&out)?)?;
+    println!("highest rate with zero misses on two cores: {max_rate} Hz");
+    plot(&curves, &args.out.join("deadline.png"))?;
+    println!("wrote {} and deadline.png", path.display());
+    Ok(())
+}
+
+fn plot(curves: &[(&str, Histogram<u64>)], path: &std::path::Path) -> Result<()> {
+    const COLORS: [(u8, u8, u8); 5] = [
+        (40, 90, 200),
+        (230, 140, 20),
+        (210, 40, 40),
+        (40, 150, 60),
+        (120, 60, 170),
+    ];
+    let series = curves
+        .iter()
+        .enumerate()
+        .map(|(i, (name, h))| Series {
+            label: name.to_string(),
+            points: (0..=200)
+                .map(|k| {
+                    let q = 1.0 - 10f64.powf(-3.0 * k as f64 / 200.0);
+                    (
+                        -(1.0 - q).max(1e-3).log10(),
+                        h.value_at_quantile(q) as f64 / 1e6,
+                    )
+                })
+                .collect(),
+            color: COLORS[i % COLORS.len()],
+            style: Style::Line,
+        })
+        .collect();
+    let panel = Panel {
+        title: "end-to-end latency (capture to command) quantiles per case (x: 1 = p90, 2 = p99, 3 = p99.9)".into(),
+        x_label: "-log10(1 - q)".into(),
+        y_label: "ms".into(),
+        series,
+        bands: Vec::new(),
+    };
+    write_png(path, &[panel], 1100, 460)?;
+    Ok(())
+}

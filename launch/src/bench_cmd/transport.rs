@@ -1,0 +1,341 @@
+//! One frame hop: the same bytes from one process (or thread) to another,
+//! through iceoryx2 zero-copy shared memory, a Unix domain socket and an
+//! in-process crossbeam channel, for 64 KiB to 8 MiB, in the same run.
+//!
+//! Every receiver sleeps until its input arrives (WaitSet, blocking read,
+//! blocking recv), as the stages do; the sender waits 5 ms between frames so
+//! the receiver is asleep each time. The hop is measured from the sender's
+//! timestamp, taken right before the send, to the receiver holding the whole
+//! frame, on CLOCK_MONOTONIC; sender on core 0, receiver on core 1.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use anyhow::{anyhow, bail, Context, Result};
+use clap::Args;
+use hdrhistogram::Histogram;
+use iceoryx2::prelude::*;
+use lodestar_messages::{FrameHeader, Stamp};
+use lodestar_plots::{write_png, Panel, Series, Style};
+use lodestar_stage::bus::Svc;
+use lodestar_stage::metrics::Metrics;
+use lodestar_stage::{now_ns, Bus, Topic};
+use serde_json::{json, Value};
+
+use super::pin_thread;
+
+/// Frame sizes: 64 KiB, a 640x480 gray frame, 2 MiB, 8 MiB.
+pub const SIZES: [usize; 4] = [64 * 1024, 640 * 480, 2 * 1024 * 1024, 8 * 1024 * 1024];
+
+/// `lodestar bench transport`
+#[derive(Args, Clone, Debug)]
+pub struct TransportArgs {
+    /// Frames per size and transport.
+    #[arg(long, default_value_t = 400)]
+    pub frames: usize,
+    /// Output folder.
+    #[arg(long, default_value = "out/bench")]
+    pub out: PathBuf,
+}
+
+/// `lodestar bench transport-peer`
+#[derive(Args, Clone, Debug)]
+pub struct PeerArgs {
+    /// iceoryx2 or uds.
+    #[arg(long)]
+    pub transport: String,
+    /// Frame size.
+    #[arg(long)]
+    pub bytes: usize,
+    /// Frames to receive.
+    #[arg(long)]
+    pub frames: usize,
+    /// iceoryx2 run name, or the socket path.
+    #[arg(long)]
+    pub name: String,
+}
+
+const WARMUP: usize = 20;
+const GAP: Duration = Duration::from_millis(5);
+
+fn histogram() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("bounds")
+}
+
+fn summary(h: &Histogram<u64>) -> Value {
+    json!({"p50_us": h.value_at_quantile(0.5) as f64 / 1e3,
+           "p99_us": h.value_at_quantile(0.99) as f64 / 1e3,
+           "max_us": h.max() as f64 / 1e3, "count": h.len()})
+}
+
+/// The receiving process: records hops and prints their summary as JSON.
+pub fn peer(args: &PeerArgs) -> Result<()> {
+    pin_thread(1);
+    let mut h = histogram();
+    match args.transport.as_str() {
+        "iceoryx2" => {
+            let bus = Bus::new(&args.name, "bench-peer", std::process::id())?;
+            let frames = bus.frame_input()?;
+            let listener = bus.listener(&Topic::Frames)?;
+            let waitset = WaitSetBuilder::new()
+                .create::<Svc>()
+                .map_err(|e| anyhow!("WaitSet: {e:?}"))?;
+            let _guard = waitset
+                .attach_notification(&listener)
+                .map_err(|e| anyhow!("attach: {e:?}"))?;
+            let mut metrics = Metrics::new("bench-peer", 0, 1);
+            println!("ready");
+            std::io::stdout().flush()?;
+            let mut seen = 0;
+            let mut last = now_ns();
+            while seen < args.frames + WARMUP {
+                waitset
+                    .wait_and_process_once_with_timeout(
+                        |_| CallbackProgression::Continue,
+                        Duration::from_secs(10),
+                    )
+                    .map_err(|e| anyhow!("WaitSet: {e:?}"))?;
+                let _ = listener.try_wait(|_| {});
+                if let Some(f) = frames.latest(&mut metrics) {
+                    let hop = now_ns().saturating_sub(f.user_header().stamp.publish_ns);
+                    if f.payload().len() != args.bytes {
+                        bail!(
+                            "frame of {} bytes, expected {}",
+                            f.payload().len(),
+                            args.bytes
+                        );
+                    }
+                    seen += 1;
+                    last = now_ns();
+                    if seen > WARMUP {
+                        h.record(hop.max(1))?;
+                    }
+                } else if now_ns() - last > 10_000_000_000 {
+                    bail!("no frame for 10 s");
+                }
+            }
+        }
+        "uds" => {
+            let mut stream = UnixStream::connect(&args.name)
+                .with_context(|| format!("connecting to {}", args.name))?;
+            println!("ready");
+            std::io::stdout().flush()?;
+            let mut buf = vec![0u8; 8 + args.bytes];
+            for i in 0..args.frames + WARMUP {
+                stream.read_exact(&mut buf)?;
+                let sent = u64::from_le_bytes(buf[..8].try_into().expect("8 bytes"));
+                let hop = now_ns().saturating_sub(sent);
+                if i >= WARMUP {
+                    h.record(hop.max(1))?;
+                }
+            }
+        }
+        other => bail!("transport '{other}': expected iceoryx2 or uds"),
+    }
+    println!("{}", summary(&h));
+    Ok(())
+}
+
+fn start_peer(
+    transport: &str,
+    bytes: usize,
+    frames: usize,
+    name: &str,
+) -> Result<std::process::Child> {
+    let exe = std::env::current_exe()?;
+    let mut child = Command::new(exe)
+        .args([
+            "bench",
+            "transport-peer",
+            "--transport",
+            transport,
+            "--bytes",
+        ])
+        .arg(bytes.to_string())
+        .arg("--frames")
+        .arg(frames.to_string())
+        .arg("--name")
+        .arg(name)
+        .stdout(Stdio::piped())
+        .spawn()?;
+    child_ready(&mut child)?;
+    Ok(child)
+}
+
+fn child_ready(child: &mut std::process::Child) -> Result<()> {
+    let out = child.stdout.as_mut().context("peer stdout")?;
+    let mut byte = [0u8; 1];
+    let mut line = Vec::new();
+    while out.read(&mut byte)? == 1 && byte[0] != b'\n' {
+        line.push(byte[0]);
+    }
+    if line != b"ready" {
+        bail!("peer did not start: {}", String::from_utf8_lossy(&line));
+    }
+    Ok(())
+}
+
+fn finish_peer(child: std::process::Child) -> Result<Value> {
+    let out = child.wait_with_output()?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let last = BufReader::new(text.as_bytes())
+        .lines()
+        .map_while(Result::ok)
+        .last()
+        .context("peer printed nothing")?;
+    serde_json::from_str(&last).with_context(|| format!("peer output '{last}'"))
+}
+
+fn iceoryx2_case(bytes: usize, frames: usize) -> Result<Value> {
+    let name = format!("bench{}-{bytes}", std::process::id());
+    let bus = Bus::new(&name, "bench-sender", 0)?;
+    let out = bus.frame_output(bytes)?;
+    let child = start_peer("iceoryx2", bytes, frames, &name)?;
+    out.refresh();
+    std::thread::sleep(Duration::from_millis(50));
+    for _ in 0..frames + WARMUP {
+        let mut sample = out.loan(bytes)?;
+        *sample.user_header_mut() = FrameHeader {
+            stamp: Stamp::new(0, 0, now_ns()),
+            width: bytes as u32,
+            height: 1,
+            intrinsics: [1.0, 1.0, 0.0, 0.0],
+        };
+        out.send(sample)?;
+        std::thread::sleep(GAP);
+    }
+    finish_peer(child)
+}
+
+fn uds_case(bytes: usize, frames: usize) -> Result<Value> {
+    let path = std::env::temp_dir().join(format!(
+        "lodestar-bench-{}-{bytes}.sock",
+        std::process::id()
+    ));
+    let _ = std::fs::remove_file(&path);
+    let listener = UnixListener::bind(&path)?;
+    let child = start_peer("uds", bytes, frames, path.to_str().context("socket path")?)?;
+    let (mut stream, _) = listener.accept()?;
+    let mut buf = vec![7u8; 8 + bytes];
+    for _ in 0..frames + WARMUP {
+        buf[..8].copy_from_slice(&now_ns().to_le_bytes());
+        stream.write_all(&buf)?;
+        std::thread::sleep(GAP);
+    }
+    let result = finish_peer(child);
+    let _ = std::fs::remove_file(&path);
+    result
+}
+
+fn crossbeam_case(bytes: usize, frames: usize) -> Result<Value> {
+    let (tx, rx) = crossbeam_channel::bounded::<(u64, Box<[u8]>)>(1);
+    let receiver = std::thread::spawn(move || {
+        pin_thread(1);
+        let mut h = histogram();
+        for i in 0..frames + WARMUP {
+            let Ok((sent, frame)) = rx.recv() else { break };
+            let hop = now_ns().saturating_sub(sent);
+            assert_eq!(frame.len(), bytes);
+            if i >= WARMUP {
+                let _ = h.record(hop.max(1));
+            }
+        }
+        summary(&h)
+    });
+    for _ in 0..frames + WARMUP {
+        let frame = vec![7u8; bytes].into_boxed_slice();
+        tx.send((now_ns(), frame))
+            .map_err(|_| anyhow!("receiver gone"))?;
+        std::thread::sleep(GAP);
+    }
+    receiver.join().map_err(|_| anyhow!("receiver panicked"))
+}
+
+/// Runs the benchmark and writes `transport.json` and `transport.png`.
+pub fn run(args: &TransportArgs) -> Result<()> {
+    pin_thread(0);
+    let mut cases = Vec::new();
+    println!(
+        "{:>9} | {:>10} {:>10} | {:>10} {:>10} | {:>10} {:>10} | {:>9}",
+        "bytes", "iox2 p50", "iox2 p99", "uds p50", "uds p99", "xbeam p50", "xbeam p99", "uds/iox2"
+    );
+    for &bytes in &SIZES {
+        let iox = iceoryx2_case(bytes, args.frames)?;
+        let uds = uds_case(bytes, args.frames)?;
+        let xb = crossbeam_case(bytes, args.frames)?;
+        let f = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+        let ratio = f(&uds, "p50_us") / f(&iox, "p50_us");
+        println!(
+            "{:>9} | {:>10.1} {:>10.1} | {:>10.1} {:>10.1} | {:>10.1} {:>10.1} | {:>8.1}x",
+            bytes,
+            f(&iox, "p50_us"),
+            f(&iox, "p99_us"),
+            f(&uds, "p50_us"),
+            f(&uds, "p99_us"),
+            f(&xb, "p50_us"),
+            f(&xb, "p99_us"),
+            ratio
+        );
+        cases.push(json!({
+            "bytes": bytes,
+            "iceoryx2_p50_us": f(&iox, "p50_us"), "iceoryx2_p99_us": f(&iox, "p99_us"),
+            "uds_p50_us": f(&uds, "p50_us"), "uds_p99_us": f(&uds, "p99_us"),
+            "crossbeam_p50_us": f(&xb, "p50_us"), "crossbeam_p99_us": f(&xb, "p99_us"),
+            "iceoryx2_max_us": f(&iox, "max_us"), "uds_max_us": f(&uds, "max_us"),
+            "crossbeam_max_us": f(&xb, "max_us"),
+            "uds_over_iceoryx2_p50": ratio,
+            "uds_over_iceoryx2_p99": f(&uds, "p99_us") / f(&iox, "p99_us"),
+            "frames": args.frames,
+        }));
+    }
+    std::fs::create_dir_all(&args.out)?;
+    let report = json!({"cases": cases, "method": "one-way hop, sender core 0, receiver core 1 asleep until the frame arrives, 5 ms between frames, CLOCK_MONOTONIC"});
+    let path = args.out.join("transport.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&report)?)?;
+    let series = |key: &str, label: &str, color| Series {
+        label: label.into(),
+        points: report["cases"]
+            .as_array()
+            .expect("cases")
+            .iter()
+            .map(|c| {
+                (
+                    (c["bytes"].as_f64().unwrap() / 1024.0).log2(),
+                    c[key].as_f64().unwrap(),
+                )
+            })
+            .collect(),
+        color,
+        style: Style::Line,
+    };
+    let panel = |q: &str| Panel {
+        title: format!("one frame hop, {q} (x: log2 KiB: 6 = 64 KiB, 13 = 8 MiB)"),
+        x_label: "log2(frame size / KiB)".into(),
+        y_label: "us".into(),
+        series: vec![
+            series(
+                &format!("iceoryx2_{q}_us"),
+                "iceoryx2 zero-copy",
+                (40, 90, 200),
+            ),
+            series(&format!("uds_{q}_us"), "Unix socket", (210, 40, 40)),
+            series(
+                &format!("crossbeam_{q}_us"),
+                "crossbeam (in-process)",
+                (40, 150, 60),
+            ),
+        ],
+        bands: Vec::new(),
+    };
+    write_png(
+        &args.out.join("transport.png"),
+        &[panel("p50"), panel("p99")],
+        1000,
+        360,
+    )?;
+    println!("wrote {} and transport.png", path.display());
+    Ok(())
+}
