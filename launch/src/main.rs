@@ -45,6 +45,8 @@ enum Command {
 }
 
 fn main() {
+    // iceoryx2 warns on stderr that no config file was loaded; its defaults are ours.
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Pose(args) => pose_cmd::run(&args),

@@ -56,6 +56,9 @@ pub struct PeerArgs {
     /// iceoryx2 run name, or the socket path.
     #[arg(long)]
     pub name: String,
+    /// Spin instead of sleeping: the transfer cost without the wake-up.
+    #[arg(long)]
+    pub awake: bool,
 }
 
 const WARMUP: usize = 20;
@@ -92,13 +95,17 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
             let mut seen = 0;
             let mut last = now_ns();
             while seen < args.frames + WARMUP {
-                waitset
-                    .wait_and_process_once_with_timeout(
-                        |_| CallbackProgression::Continue,
-                        Duration::from_secs(10),
-                    )
-                    .map_err(|e| anyhow!("WaitSet: {e:?}"))?;
-                let _ = listener.try_wait(|_| {});
+                if args.awake {
+                    std::hint::spin_loop();
+                } else {
+                    waitset
+                        .wait_and_process_once_with_timeout(
+                            |_| CallbackProgression::Continue,
+                            Duration::from_secs(10),
+                        )
+                        .map_err(|e| anyhow!("WaitSet: {e:?}"))?;
+                    let _ = listener.try_wait(|_| {});
+                }
                 if let Some(f) = frames.latest(&mut metrics) {
                     let hop = now_ns().saturating_sub(f.user_header().stamp.publish_ns);
                     if f.payload().len() != args.bytes {
@@ -124,8 +131,19 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
             println!("ready");
             std::io::stdout().flush()?;
             let mut buf = vec![0u8; 8 + args.bytes];
+            stream.set_nonblocking(args.awake)?;
             for i in 0..args.frames + WARMUP {
-                stream.read_exact(&mut buf)?;
+                let mut filled = 0;
+                while filled < buf.len() {
+                    match stream.read(&mut buf[filled..]) {
+                        Ok(0) => bail!("the sender closed the socket"),
+                        Ok(n) => filled += n,
+                        Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                            std::hint::spin_loop()
+                        }
+                        Err(e) => return Err(e.into()),
+                    }
+                }
                 let sent = u64::from_le_bytes(buf[..8].try_into().expect("8 bytes"));
                 let hop = now_ns().saturating_sub(sent);
                 if i >= WARMUP {
@@ -144,23 +162,21 @@ fn start_peer(
     bytes: usize,
     frames: usize,
     name: &str,
+    awake: bool,
 ) -> Result<std::process::Child> {
-    let exe = std::env::current_exe()?;
-    let mut child = Command::new(exe)
-        .args([
-            "bench",
-            "transport-peer",
-            "--transport",
-            transport,
-            "--bytes",
-        ])
+    let mut cmd = Command::new(std::env::current_exe()?);
+    cmd.args(["bench", "transport-peer", "--transport", transport])
+        .arg("--bytes")
         .arg(bytes.to_string())
         .arg("--frames")
         .arg(frames.to_string())
         .arg("--name")
         .arg(name)
-        .stdout(Stdio::piped())
-        .spawn()?;
+        .stdout(Stdio::piped());
+    if awake {
+        cmd.arg("--awake");
+    }
+    let mut child = cmd.spawn()?;
     child_ready(&mut child)?;
     Ok(child)
 }
@@ -189,14 +205,19 @@ fn finish_peer(child: std::process::Child) -> Result<Value> {
     serde_json::from_str(&last).with_context(|| format!("peer output '{last}'"))
 }
 
-fn iceoryx2_case(bytes: usize, frames: usize) -> Result<Value> {
+fn iceoryx2_case(bytes: usize, frames: usize, awake: bool) -> Result<Value> {
     let name = format!("bench{}-{bytes}", std::process::id());
     let bus = Bus::new(&name, "bench-sender", 0)?;
     let out = bus.frame_output(bytes)?;
-    let child = start_peer("iceoryx2", bytes, frames, &name)?;
+    let mut child = start_peer("iceoryx2", bytes, frames, &name, awake)?;
     out.refresh();
     std::thread::sleep(Duration::from_millis(50));
-    for _ in 0..frames + WARMUP {
+    // Until the peer has its count: a frame sent before its subscriber was
+    // connected is not delivered, so the sender does not count its sends.
+    for _ in 0..3 * (frames + WARMUP) {
+        if child.try_wait()?.is_some() {
+            break;
+        }
         let mut sample = out.loan(bytes)?;
         *sample.user_header_mut() = FrameHeader {
             stamp: Stamp::new(0, 0, now_ns()),
@@ -210,14 +231,20 @@ fn iceoryx2_case(bytes: usize, frames: usize) -> Result<Value> {
     finish_peer(child)
 }
 
-fn uds_case(bytes: usize, frames: usize) -> Result<Value> {
+fn uds_case(bytes: usize, frames: usize, awake: bool) -> Result<Value> {
     let path = std::env::temp_dir().join(format!(
         "lodestar-bench-{}-{bytes}.sock",
         std::process::id()
     ));
     let _ = std::fs::remove_file(&path);
     let listener = UnixListener::bind(&path)?;
-    let child = start_peer("uds", bytes, frames, path.to_str().context("socket path")?)?;
+    let child = start_peer(
+        "uds",
+        bytes,
+        frames,
+        path.to_str().context("socket path")?,
+        awake,
+    )?;
     let (mut stream, _) = listener.accept()?;
     let mut buf = vec![7u8; 8 + bytes];
     for _ in 0..frames + WARMUP {
@@ -230,13 +257,25 @@ fn uds_case(bytes: usize, frames: usize) -> Result<Value> {
     result
 }
 
-fn crossbeam_case(bytes: usize, frames: usize) -> Result<Value> {
+fn crossbeam_case(bytes: usize, frames: usize, awake: bool) -> Result<Value> {
     let (tx, rx) = crossbeam_channel::bounded::<(u64, Box<[u8]>)>(1);
     let receiver = std::thread::spawn(move || {
         pin_thread(1);
         let mut h = histogram();
         for i in 0..frames + WARMUP {
-            let Ok((sent, frame)) = rx.recv() else { break };
+            let received = if awake {
+                loop {
+                    match rx.try_recv() {
+                        Ok(v) => break Ok(v),
+                        Err(crossbeam_channel::TryRecvError::Empty) => std::hint::spin_loop(),
+                        Err(e) => break Err(e),
+                    }
+                }
+            } else {
+                rx.recv()
+                    .map_err(|_| crossbeam_channel::TryRecvError::Disconnected)
+            };
+            let Ok((sent, frame)) = received else { break };
             let hop = now_ns().saturating_sub(sent);
             assert_eq!(frame.len(), bytes);
             if i >= WARMUP {
@@ -254,45 +293,80 @@ fn crossbeam_case(bytes: usize, frames: usize) -> Result<Value> {
     receiver.join().map_err(|_| anyhow!("receiver panicked"))
 }
 
+/// One transport at one size, asleep and awake.
+fn measure(bytes: usize, frames: usize, awake: bool) -> Result<[Value; 3]> {
+    Ok([
+        iceoryx2_case(bytes, frames, awake)?,
+        uds_case(bytes, frames, awake)?,
+        crossbeam_case(bytes, frames, awake)?,
+    ])
+}
+
 /// Runs the benchmark and writes `transport.json` and `transport.png`.
+///
+/// The contract's fields are the hop to a sleeping receiver, as in the
+/// pipeline; the `*_awake_*` fields repeat it with a spinning receiver, which
+/// leaves the transfer alone without the wake-up.
 pub fn run(args: &TransportArgs) -> Result<()> {
     pin_thread(0);
     let mut cases = Vec::new();
-    println!(
-        "{:>9} | {:>10} {:>10} | {:>10} {:>10} | {:>10} {:>10} | {:>9}",
-        "bytes", "iox2 p50", "iox2 p99", "uds p50", "uds p99", "xbeam p50", "xbeam p99", "uds/iox2"
-    );
-    for &bytes in &SIZES {
-        let iox = iceoryx2_case(bytes, args.frames)?;
-        let uds = uds_case(bytes, args.frames)?;
-        let xb = crossbeam_case(bytes, args.frames)?;
-        let f = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
-        let ratio = f(&uds, "p50_us") / f(&iox, "p50_us");
+    let f = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+    for awake in [false, true] {
         println!(
-            "{:>9} | {:>10.1} {:>10.1} | {:>10.1} {:>10.1} | {:>10.1} {:>10.1} | {:>8.1}x",
-            bytes,
-            f(&iox, "p50_us"),
-            f(&iox, "p99_us"),
-            f(&uds, "p50_us"),
-            f(&uds, "p99_us"),
-            f(&xb, "p50_us"),
-            f(&xb, "p99_us"),
-            ratio
+            "receiver {}:",
+            if awake {
+                "awake (spinning: the transfer alone)"
+            } else {
+                "asleep until the frame arrives (as in the pipeline)"
+            }
         );
-        cases.push(json!({
-            "bytes": bytes,
-            "iceoryx2_p50_us": f(&iox, "p50_us"), "iceoryx2_p99_us": f(&iox, "p99_us"),
-            "uds_p50_us": f(&uds, "p50_us"), "uds_p99_us": f(&uds, "p99_us"),
-            "crossbeam_p50_us": f(&xb, "p50_us"), "crossbeam_p99_us": f(&xb, "p99_us"),
-            "iceoryx2_max_us": f(&iox, "max_us"), "uds_max_us": f(&uds, "max_us"),
-            "crossbeam_max_us": f(&xb, "max_us"),
-            "uds_over_iceoryx2_p50": ratio,
-            "uds_over_iceoryx2_p99": f(&uds, "p99_us") / f(&iox, "p99_us"),
-            "frames": args.frames,
-        }));
+        println!(
+            "{:>9} | {:>10} {:>10} | {:>10} {:>10} | {:>10} {:>10} | {:>9}",
+            "bytes",
+            "iox2 p50",
+            "iox2 p99",
+            "uds p50",
+            "uds p99",
+            "xbeam p50",
+            "xbeam p99",
+            "uds/iox2"
+        );
+        for (i, &bytes) in SIZES.iter().enumerate() {
+            let [iox, uds, xb] = measure(bytes, args.frames, awake)?;
+            let ratio = f(&uds, "p50_us") / f(&iox, "p50_us");
+            println!(
+                "{:>9} | {:>10.1} {:>10.1} | {:>10.1} {:>10.1} | {:>10.1} {:>10.1} | {:>8.1}x",
+                bytes,
+                f(&iox, "p50_us"),
+                f(&iox, "p99_us"),
+                f(&uds, "p50_us"),
+                f(&uds, "p99_us"),
+                f(&xb, "p50_us"),
+                f(&xb, "p99_us"),
+                ratio
+            );
+            let suffix = if awake { "_awake" } else { "" };
+            if !awake {
+                cases.push(json!({"bytes": bytes, "frames": args.frames}));
+            }
+            let c = cases[i].as_object_mut().expect("object");
+            for (name, v) in [("iceoryx2", &iox), ("uds", &uds), ("crossbeam", &xb)] {
+                for q in ["p50", "p99", "max"] {
+                    c.insert(
+                        format!("{name}{suffix}_{q}_us"),
+                        json!(f(v, &format!("{q}_us"))),
+                    );
+                }
+            }
+            c.insert(format!("uds_over_iceoryx2{suffix}_p50"), json!(ratio));
+            c.insert(
+                format!("uds_over_iceoryx2{suffix}_p99"),
+                json!(f(&uds, "p99_us") / f(&iox, "p99_us")),
+            );
+        }
     }
     std::fs::create_dir_all(&args.out)?;
-    let report = json!({"cases": cases, "method": "one-way hop, sender core 0, receiver core 1 asleep until the frame arrives, 5 ms between frames, CLOCK_MONOTONIC"});
+    let report = json!({"cases": cases, "method": "one-way hop, sender core 0, receiver core 1, 5 ms between frames, CLOCK_MONOTONIC; plain fields: receiver asleep until the frame arrives (WaitSet, blocking read, blocking recv); *_awake_*: receiver spinning"});
     let path = args.out.join("transport.json");
     std::fs::write(&path, serde_json::to_string_pretty(&report)?)?;
     let series = |key: &str, label: &str, color| Series {
@@ -311,19 +385,22 @@ pub fn run(args: &TransportArgs) -> Result<()> {
         color,
         style: Style::Line,
     };
-    let panel = |q: &str| Panel {
-        title: format!("one frame hop, {q} (x: log2 KiB: 6 = 64 KiB, 13 = 8 MiB)"),
+    let panel = |mode: &str, q: &str| Panel {
+        title: format!(
+            "one frame hop, {q}, receiver {} (x: log2 KiB: 6 = 64 KiB, 13 = 8 MiB)",
+            if mode.is_empty() { "asleep" } else { "awake" }
+        ),
         x_label: "log2(frame size / KiB)".into(),
         y_label: "us".into(),
         series: vec![
             series(
-                &format!("iceoryx2_{q}_us"),
+                &format!("iceoryx2{mode}_{q}_us"),
                 "iceoryx2 zero-copy",
                 (40, 90, 200),
             ),
-            series(&format!("uds_{q}_us"), "Unix socket", (210, 40, 40)),
+            series(&format!("uds{mode}_{q}_us"), "Unix socket", (210, 40, 40)),
             series(
-                &format!("crossbeam_{q}_us"),
+                &format!("crossbeam{mode}_{q}_us"),
                 "crossbeam (in-process)",
                 (40, 150, 60),
             ),
@@ -332,9 +409,9 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     };
     write_png(
         &args.out.join("transport.png"),
-        &[panel("p50"), panel("p99")],
+        &[panel("", "p50"), panel("", "p99"), panel("_awake", "p50")],
         1000,
-        360,
+        340,
     )?;
     println!("wrote {} and transport.png", path.display());
     Ok(())
