@@ -361,8 +361,16 @@ fn malformed_messages_are_rejected_and_counted_while_stats_and_swap_work() {
     for s in STAGES {
         assert!(table.contains(s), "{s} missing from:\n{table}");
     }
-    // A swap through the command, while the flight goes on.
-    let swap = lodestar(&["swap", "ransac", "--run", &run]);
+    // A swap through the command, to a binary named on the command line, while the flight goes on.
+    let successor = binary("lodestar-ransac");
+    let swap = lodestar(&[
+        "swap",
+        "ransac",
+        "--run",
+        &run,
+        "--binary",
+        successor.to_str().unwrap(),
+    ]);
     succeed(swap.clone(), "lodestar swap");
     let answer: Value = serde_json::from_slice(&swap.stdout).expect("swap prints JSON");
     assert!(
@@ -390,6 +398,8 @@ fn malformed_messages_are_rejected_and_counted_while_stats_and_swap_work() {
     let swaps = r["swaps"].as_array().unwrap();
     assert_eq!(swaps.len(), 1);
     assert_eq!(swaps[0]["stage"], "ransac");
+    assert_eq!(swaps[0]["binary"], successor.to_str().unwrap());
+    assert_eq!(swaps[0]["cause"], "lodestar swap");
     assert_eq!(swaps[0]["lost_frames"], 0);
 }
 
