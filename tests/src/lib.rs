@@ -29,3 +29,15 @@ pub fn lodestar(args: &[&str]) -> Output {
         .output()
         .expect("lodestar starts")
 }
+
+/// Runs the `lodestar` binary with `args` and panics with its stderr unless it succeeds.
+pub fn lodestar_ok(args: &[&str]) -> Output {
+    let out = lodestar(args);
+    assert!(
+        out.status.success(),
+        "lodestar {} failed:\n{}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}

@@ -13,7 +13,7 @@ use lodestar_messages::{
 };
 use lodestar_stage::metrics::Metrics;
 use lodestar_stage::{Bus, Topic};
-use lodestar_tests::{binary, lodestar};
+use lodestar_tests::{binary, lodestar, lodestar_ok};
 use serde_json::Value;
 
 const STAGES: [&str; 5] = ["source", "features", "ransac", "pkf", "control"];
@@ -30,7 +30,7 @@ fn default_world() -> (PathBuf, PathBuf) {
         .join("lodestar-test-world");
     let (world, map) = (dir.join("world"), dir.join("map.ldmap"));
     if !world.join("world.json").exists() {
-        let out = lodestar(&[
+        lodestar_ok(&[
             "world",
             "generate",
             "--seed",
@@ -38,14 +38,9 @@ fn default_world() -> (PathBuf, PathBuf) {
             "--out",
             world.to_str().unwrap(),
         ]);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
     }
     if !map.exists() {
-        let out = lodestar(&[
+        lodestar_ok(&[
             "map",
             "build",
             "--world",
@@ -55,11 +50,6 @@ fn default_world() -> (PathBuf, PathBuf) {
             "--detector",
             "orb",
         ]);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
     }
     (world, map)
 }

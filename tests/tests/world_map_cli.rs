@@ -1,13 +1,13 @@
 //! `lodestar world` and `lodestar map`, run as processes.
 
-use lodestar_tests::lodestar;
+use lodestar_tests::{lodestar, lodestar_ok};
 
 #[test]
 fn generate_preview_and_build_a_map() {
     let dir = std::env::temp_dir().join(format!("lodestar-world-cli-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let world = dir.join("world");
-    let out = lodestar(&[
+    lodestar_ok(&[
         "world",
         "generate",
         "--seed",
@@ -17,16 +17,11 @@ fn generate_preview_and_build_a_map() {
         "--out",
         world.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     for f in ["world.json", "dem.tif", "template.tif", "camera.tif"] {
         assert!(world.join(f).exists(), "{f} missing");
     }
     let png = dir.join("preview.png");
-    let out = lodestar(&[
+    lodestar_ok(&[
         "world",
         "preview",
         "--world",
@@ -40,14 +35,9 @@ fn generate_preview_and_build_a_map() {
         "--out",
         png.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
     let map = dir.join("map.ldmap");
-    let out = lodestar(&[
+    let out = lodestar_ok(&[
         "map",
         "build",
         "--world",
@@ -59,11 +49,6 @@ fn generate_preview_and_build_a_map() {
         "--area",
         "200,200,1800,1400",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("landmarks (orb)"), "{stderr}");
     assert!(std::fs::metadata(&map).unwrap().len() > 10_000);

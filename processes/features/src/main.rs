@@ -12,7 +12,9 @@ use lodestar_mapdb::{match_frame, match_frame_guided, FrameMatchOptions, MapData
 use lodestar_messages::{CorrespondenceMsg, EstimateMsg, Matches, Stamp, MAX_CORRESPONDENCES};
 use lodestar_stage::bus::FrameInput;
 use lodestar_stage::prior::{pose_prior, Guide};
-use lodestar_stage::{main_of, now_ns, Context, Flow, Harness, Input, Output, Stage, Topic};
+use lodestar_stage::{
+    main_of, now_ns, Context, Flow, FrameSequence, Harness, Input, Output, Stage, Topic,
+};
 use lodestar_world::World;
 
 struct Features {
@@ -29,8 +31,7 @@ struct Features {
     estimates: Input<EstimateMsg>,
     out: Output<Matches>,
     prior: Guide,
-    last_tick: Option<u64>,
-    frame_every: u64,
+    sequence: FrameSequence,
     unguided: u64,
     scales: Vec<f64>,
 }
@@ -70,8 +71,7 @@ impl Features {
             estimates: bus.input(Topic::Estimates, 8)?,
             out: bus.output(Topic::Matches)?,
             prior: Guide::new(h.config()),
-            last_tick: None,
-            frame_every: config.frame_every as u64,
+            sequence: FrameSequence::new(config.frame_every),
             unguided: 0,
             scales: Vec::new(),
         })
@@ -87,12 +87,8 @@ impl Stage for Features {
         let start = now_ns();
         let header = *frame.user_header();
         let tick = header.stamp.tick;
-        if self.last_tick.is_some_and(|t| tick <= t) {
+        if !self.sequence.admit(tick, ctx.metrics) {
             return Ok(Flow::Continue); // served already (a resend, or history after a swap)
-        }
-        if let Some(last) = self.last_tick {
-            ctx.metrics
-                .dropped((tick - last).saturating_sub(self.frame_every) / self.frame_every);
         }
         let [fx, fy, cx, cy] = header.intrinsics;
         let camera = PinholeCamera::new(fx, fy, cx, cy);
@@ -162,12 +158,12 @@ impl Stage for Features {
         }
         self.out.send(msg)?;
         ctx.metrics.served(tick, start, header.stamp.capture_ns);
-        self.last_tick = Some(tick);
+        self.sequence.served(tick);
         Ok(Flow::Continue)
     }
 
     fn last_tick(&self) -> Option<u64> {
-        self.last_tick
+        self.sequence.last()
     }
 
     fn handover_state(&self) -> Vec<f64> {
@@ -175,7 +171,7 @@ impl Stage for Features {
     }
 
     fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()> {
-        self.last_tick = last_tick;
+        self.sequence.resume_after(last_tick);
         self.prior.restore(state);
         Ok(())
     }

@@ -43,7 +43,6 @@ struct PkfStage {
     applied: VecDeque<u64>,
     /// The last tick the predecessor published (its fixes are in the hand-over estimate).
     predecessor_served: Option<u64>,
-    capture: VecDeque<(u64, u64)>,
     mode: Mode,
     fix_wait_ns: u64,
     late_fixes: u64,
@@ -98,7 +97,6 @@ impl PkfStage {
             early: Vec::new(),
             applied: VecDeque::new(),
             predecessor_served: None,
-            capture: VecDeque::new(),
             mode: config.mode,
             fix_wait_ns: (FIX_WAIT * config.dt * 1e9) as u64,
             late_fixes: 0,
@@ -161,10 +159,6 @@ impl PkfStage {
         if self.waiting.take().is_some() {
             // The previous tick's fix never came; its estimate went unpublished.
             ctx.metrics.dropped(1);
-        }
-        self.capture.push_back((t.stamp.tick, t.stamp.capture_ns));
-        while self.capture.len() > HISTORY {
-            self.capture.pop_front();
         }
         if t.has_frame == 1 {
             self.waiting = Some(Waiting {
@@ -317,7 +311,6 @@ impl Stage for PkfStage {
         } else {
             Some(tick)
         };
-        self.capture.push_back((tick, 0));
         if state.len() >= 45 {
             if state[42] == 1.0 {
                 self.waiting = Some(Waiting {

@@ -10,7 +10,9 @@ use lodestar_geometry::{
 };
 use lodestar_messages::{BearingMsg, EstimateMsg, Fix, FixStatus, Matches, Stamp};
 use lodestar_stage::prior::{pose_prior, Guide};
-use lodestar_stage::{main_of, now_ns, Context, Flow, Harness, Input, Output, Stage, Topic};
+use lodestar_stage::{
+    main_of, now_ns, Context, Flow, FrameSequence, Harness, Input, Output, Stage, Topic,
+};
 use nalgebra::{Vector2, Vector3};
 
 struct Ransac {
@@ -19,8 +21,7 @@ struct Ransac {
     estimates: Input<EstimateMsg>,
     out: Output<Fix>,
     prior: Guide,
-    last_tick: Option<u64>,
-    frame_every: u64,
+    sequence: FrameSequence,
     by_status: [u64; 4],
 }
 
@@ -29,7 +30,7 @@ impl Ransac {
         let c = h.config().camera;
         h.wake_on(&Topic::Matches)?;
         h.wake_on(&Topic::Estimates)?;
-        let frame_every = h.config().frame_every as u64;
+        let frame_every = h.config().frame_every;
         let bus = h.bus();
         Ok(Self {
             camera: PinholeCamera::new(c.fx, c.fy, c.cx, c.cy),
@@ -37,8 +38,7 @@ impl Ransac {
             estimates: bus.input(Topic::Estimates, 8)?,
             out: bus.output(Topic::Fixes)?,
             prior: Guide::new(h.config()),
-            last_tick: None,
-            frame_every,
+            sequence: FrameSequence::new(frame_every),
             by_status: [0; 4],
         })
     }
@@ -63,12 +63,8 @@ impl Stage for Ransac {
         let start = now_ns();
         let m = sample.payload();
         let tick = m.stamp.tick;
-        if self.last_tick.is_some_and(|t| tick <= t) {
+        if !self.sequence.admit(tick, ctx.metrics) {
             return Ok(Flow::Continue);
-        }
-        if let Some(last) = self.last_tick {
-            ctx.metrics
-                .dropped((tick - last).saturating_sub(self.frame_every) / self.frame_every);
         }
         let pixels: Vec<Vector2<f64>> = m.entries().iter().map(|c| c.pixel.into()).collect();
         let points: Vec<Vector3<f64>> = m.entries().iter().map(|c| c.landmark.into()).collect();
@@ -132,12 +128,12 @@ impl Stage for Ransac {
         self.by_status[fix.status as usize] += 1;
         self.out.send(fix)?;
         ctx.metrics.served(tick, start, capture_ns);
-        self.last_tick = Some(tick);
+        self.sequence.served(tick);
         Ok(Flow::Continue)
     }
 
     fn last_tick(&self) -> Option<u64> {
-        self.last_tick
+        self.sequence.last()
     }
 
     fn handover_state(&self) -> Vec<f64> {
@@ -145,7 +141,7 @@ impl Stage for Ransac {
     }
 
     fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()> {
-        self.last_tick = last_tick;
+        self.sequence.resume_after(last_tick);
         self.prior.restore(state);
         Ok(())
     }

@@ -409,11 +409,17 @@ pub type FrameSample = SampleMut<Svc, [u8], FrameHeader>;
 impl FrameOutput {
     /// Loans a zeroed frame of `pixels` bytes in shared memory.
     pub fn loan(&self, pixels: usize) -> Result<FrameSample> {
-        let sample = self
+        let mut sample = self
             .publisher
             .loan_slice_uninit(pixels)
             .map_err(|e| anyhow!("cannot loan a frame of {pixels} bytes: {e:?}"))?;
-        Ok(sample.write_from_fn(|_| 0))
+        let payload = sample.payload_mut();
+        // SAFETY: a memset of the whole loaned slice (`payload.len()` bytes),
+        // after which every byte is initialised.
+        unsafe {
+            std::ptr::write_bytes(payload.as_mut_ptr(), 0, payload.len());
+            Ok(sample.assume_init())
+        }
     }
 
     /// Stamps the header's publish time and this instance, sends and notifies.

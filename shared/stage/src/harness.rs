@@ -24,7 +24,7 @@ use clap::Args;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
-use lodestar_messages::{Handover, Role, StageRequest, Stamp, HANDOVER_STATE_LEN};
+use lodestar_messages::{Handover, Role, StageRequest, StageStats, Stamp, HANDOVER_STATE_LEN};
 
 use crate::bus::{Bus, Input, Output, Svc, Topic};
 use crate::clock::now_ns;
@@ -104,8 +104,6 @@ pub struct Harness {
     stats: Output<StageStats>,
     standby: bool,
 }
-
-use lodestar_messages::StageStats;
 
 /// Encodes "no tick yet" in a stamp.
 const NO_TICK: u64 = u64::MAX;

@@ -10,9 +10,11 @@ pub mod config;
 pub mod harness;
 pub mod metrics;
 pub mod prior;
+pub mod sequence;
 
 pub use bus::{Bus, FrameInput, FrameOutput, Input, Output, Topic};
 pub use clock::now_ns;
 pub use config::{CameraConfig, Mode, PipelineConfig};
 pub use harness::{main_of, Context, Flow, Harness, Stage, StageArgs};
 pub use metrics::{Metrics, StageRecord};
+pub use sequence::FrameSequence;
