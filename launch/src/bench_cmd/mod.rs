@@ -2,6 +2,7 @@
 //! table, JSON and PNG plots under `out/bench/`.
 
 pub mod deadline;
+pub mod render;
 pub mod stages;
 pub mod transport;
 
@@ -25,6 +26,8 @@ enum BenchCommand {
     Stages(stages::StagesArgs),
     /// The whole pipeline at 10, 20, 30 Hz on two cores, on one core, and beside a CPU hog.
     Deadline(deadline::DeadlineArgs),
+    /// The on-board camera's render time per frame along the scenario's route.
+    Render(render::RenderArgs),
     /// The CPU hog of the deadline study (started by it).
     #[command(hide = true)]
     Hog,
@@ -37,6 +40,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         BenchCommand::TransportPeer(a) => transport::peer(a),
         BenchCommand::Stages(a) => stages::run(a),
         BenchCommand::Deadline(a) => deadline::run(a),
+        BenchCommand::Render(a) => render::run(a),
         BenchCommand::Hog => deadline::hog(),
     }
 }

@@ -2,7 +2,15 @@
 //! the world's camera-side orthophoto draped over its height model.
 //!
 //! Each pixel's ray `d = Aᵀ K⁻¹ [u; v; 1]` is marched with steps that can
-//! never pass the first intersection. The height model is cut into blocks
+//! never pass the first intersection. Frames are rendered in tiles of 8 x 8
+//! pixels: each tile gets the band of heights its rays can meet the terrain
+//! in, and each row of a tile is marched as one packet of eight rays in
+//! vector lanes (the [`packet`] module, with exact ray-patch roots). Rays
+//! the packets cannot take (a tile leaving the model, the camera inside the
+//! band, grazing rays) and [`FrameRenderer::cast`] use the scalar march
+//! below, which [`FrameRenderer::render_reference`] applies to every pixel.
+//!
+//! The scalar march: the height model is cut into blocks
 //! of 16 x 16 posts, each with its highest height and bounds `s_x`, `s_y` on
 //! its slope along x and y (the largest height difference between
 //! neighbouring posts along that axis over their spacing: a bilinear patch's
@@ -10,10 +18,16 @@
 //! highest point crosses the block in one step; inside, a ray at height `g`
 //! above the ground cannot meet it within `g / (|d_z| + s_x |d_x| + s_y |d_y|)`
 //! (sphere tracing for height fields), and never steps past the block's edge,
-//! where another bound applies. The first hit is the one returned, so
-//! occlusion is exact, and a cliff slows only the rays that pass it. About
-//! ten height lookups per ray at the nominal altitude. The hit point's
-//! camera-side orthophoto value is sampled bilinearly.
+//! where another bound applies. Each step below a block's top also solves
+//! for the ray's exact crossing of the cell it is over (the [`cell`]
+//! module) and, without one, moves on at least to that cell's exit, so a
+//! cliff, whose block's slope bound makes sphere steps tiny, costs at most a
+//! step per cell. The first hit is the one returned, so occlusion is exact.
+//! The hit point's camera-side orthophoto value is sampled bilinearly (both
+//! paths).
+//!
+//! On the default route the packets take every ray, at 1.7 height lookups a
+//! ray; `lodestar bench render` measures them against the scalar reference.
 //!
 //! Pixel `(col, row)` of a frame shows the scene at continuous image
 //! coordinates `(col, row)`, the same convention as
@@ -21,9 +35,16 @@
 //! point and the pixel that renders it agree.
 #![deny(missing_docs)]
 
+pub mod bounds;
+pub mod cell;
+pub mod packet;
+
+use bounds::{BoundPyramid, BLOCK};
+use cell::CellPoint;
 use lodestar_geometry::{CameraPose, PinholeCamera};
 use lodestar_world::World;
 use nalgebra::{Vector2, Vector3};
+use packet::{Band, Heights, Packet, LANES};
 
 /// A rendered frame's size or buffer is wrong.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
@@ -51,6 +72,24 @@ pub struct RenderStats {
     pub misses: usize,
     /// Height lookups, all rays together.
     pub steps: usize,
+    /// Rays the scalar march took (the rest went in packets).
+    pub scalar: usize,
+}
+
+impl RenderStats {
+    /// Counts one pixel, hit (`Some`) or not, and returns its value (0 for a miss).
+    fn count(&mut self, value: Option<u8>) -> u8 {
+        match value {
+            Some(v) => {
+                self.hits += 1;
+                v
+            }
+            None => {
+                self.misses += 1;
+                0
+            }
+        }
+    }
 }
 
 /// Renders frames of one world with one camera.
@@ -59,8 +98,7 @@ pub struct FrameRenderer<'w> {
     camera: PinholeCamera,
     width: usize,
     height: usize,
-    blocks: Vec<Block>,
-    blocks_x: usize,
+    bounds: BoundPyramid,
     top: f64,
     bottom: f64,
     threads: usize,
@@ -68,16 +106,8 @@ pub struct FrameRenderer<'w> {
     post_to_camera: (f64, f64, f64),
 }
 
-/// Height bound and slope bounds (along x and y) of one block of posts.
-#[derive(Clone, Copy, Debug)]
-struct Block {
-    max: f64,
-    slope_x: f64,
-    slope_y: f64,
-}
-
-/// Rays marched together by `render`.
-const LANES: usize = 4;
+/// Image rows per tile (a tile is `LANES` pixels wide).
+const TILE_ROWS: usize = 8;
 
 /// What one marching step found.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -114,6 +144,8 @@ struct Ray {
     descent: f64,
     abs_dx: f64,
     abs_dy: f64,
+    /// Ray parameter of `NUDGE_POSTS` along the ray's faster axis.
+    nudge: f64,
     t: f64,
     steps: usize,
     done: bool,
@@ -142,6 +174,7 @@ impl Ray {
             descent: (-d.z).max(0.0),
             abs_dx: d.x.abs(),
             abs_dy: d.y.abs(),
+            nudge: NUDGE_POSTS / du.abs().max(dv.abs()).max(1e-12),
             t: if o.z > o.start && d.z < 0.0 {
                 (o.z - o.start) / -d.z
             } else {
@@ -156,23 +189,6 @@ impl Ray {
     #[inline]
     fn post(&self) -> (f64, f64) {
         (self.u0 + self.t * self.du, self.v0 + self.t * self.dv)
-    }
-
-    /// The first crossing of the terrain between `lo` (above) and `hi` (below).
-    fn bisect(&self, r: &FrameRenderer<'_>, mut lo: f64, mut hi: f64) -> f64 {
-        for _ in 0..30 {
-            let mid = 0.5 * (lo + hi);
-            let (u, v) = (self.u0 + mid * self.du, self.v0 + mid * self.dv);
-            if self.origin_z + mid * self.dz - r.height_at(u, v) > 0.0 {
-                lo = mid;
-            } else {
-                hi = mid;
-            }
-            if (hi - lo) * self.descent.max(1e-3) < 0.5 * HIT_TOLERANCE {
-                break;
-            }
-        }
-        0.5 * (lo + hi)
     }
 
     /// One step of the march (see the crate doc).
@@ -192,65 +208,56 @@ impl Ray {
         }
         let (c, row) = (u as usize, v as usize);
         let (bx, by) = (c / BLOCK, row / BLOCK);
-        let block = r.blocks[by * r.blocks_x + bx];
+        let block = r.bounds.block(bx, by);
         // Where the ray leaves this block (branch-free: the edge is fixed per ray).
         let exit_u = (((bx + self.edge_u) * BLOCK) as f64 - u) * self.inv_du;
         let exit_v = (((by + self.edge_v) * BLOCK) as f64 - v) * self.inv_dv;
         let t_exit = self.t + exit_u.min(exit_v).max(0.0);
-        let eps = 1e-6;
         let z = self.origin_z + self.t * self.dz;
         let z_lowest = z + (t_exit - self.t).min(1e12) * self.dz.min(0.0);
-        if z_lowest > block.max + HIT_TOLERANCE {
-            self.t = t_exit + eps; // over the whole block without touching it
+        if z_lowest > block.max {
+            self.t = t_exit + self.nudge; // over the whole block without touching it
             return Step::Continue;
         }
-        // Bilinear height at (u, v), inline: this is the hot loop.
-        let (fu, fv) = (u - c as f64, v - row as f64);
         let i = row * width + c;
-        let (a, b) = (data[i] as f64, data[i + 1] as f64);
-        let (e, f) = (data[i + width] as f64, data[i + width + 1] as f64);
-        let top = a + (b - a) * fu;
-        let ground = top + (e + (f - e) * fu - top) * fv;
-        let gap = z - ground;
-        if gap < 0.0 && self.steps == 1 {
-            return Step::Miss; // the camera is under the terrain
+        let point = CellPoint {
+            posts: [
+                data[i] as f64,
+                data[i + 1] as f64,
+                data[i + width] as f64,
+                data[i + width + 1] as f64,
+            ],
+            fu: u - c as f64,
+            fv: v - row as f64,
+            z,
+        };
+        let cell_exit_u = ((c + self.edge_u) as f64 - u) * self.inv_du;
+        let cell_exit_v = ((row + self.edge_v) as f64 - v) * self.inv_dv;
+        let cell_exit = cell_exit_u.min(cell_exit_v).max(0.0);
+        let (gap, root) = cell::crossing(&point, [self.du, self.dv, self.dz], cell_exit);
+        if gap <= 0.0 {
+            // Under the surface: the camera itself on the first step, else
+            // the crossing was within the last nudge.
+            return if self.steps == 1 {
+                Step::Miss
+            } else {
+                Step::Hit
+            };
         }
-        if gap < HIT_TOLERANCE {
+        if root.is_finite() {
+            self.t += root;
             return Step::Hit;
         }
+        // No crossing in this cell: on to its exit, or further by the
+        // block's sphere-tracing bound while that stays inside the block.
         let rate = self.descent + block.slope_x * self.abs_dx + block.slope_y * self.abs_dy;
         let safe = if rate > 0.0 {
             gap / rate
         } else {
             f64::INFINITY
         };
-        // Close to the ground, a Newton step on the exact bilinear patch
-        // finishes in one or two steps where the safe step would take several.
-        // It may overshoot only into the patch the ray already stands on, so
-        // if it lands below ground the hit is bracketed and bisected.
-        if gap < NEWTON_GAP {
-            let dh = ((b - a) + (a - b - e + f) * fv) * self.du
-                + ((e - a) + (a - b - e + f) * fu) * self.dv;
-            let closing = self.descent + dh;
-            if closing > 0.0 {
-                let t_new = self.t + gap / closing;
-                let (un, vn) = (self.u0 + t_new * self.du, self.v0 + t_new * self.dv);
-                if un as usize == c && vn as usize == row {
-                    let g = self.origin_z + t_new * self.dz - r.height_at(un, vn);
-                    if g.abs() < HIT_TOLERANCE {
-                        self.t = t_new;
-                        return Step::Hit;
-                    }
-                    if g < 0.0 {
-                        self.t = self.bisect(r, self.t, t_new);
-                        return Step::Hit;
-                    }
-                    self.t = t_new.max(self.t + safe);
-                    return Step::Continue;
-                }
-            }
-        }
-        self.t = (self.t + safe).min(t_exit + eps);
+        let sphere = (self.t + safe).min(t_exit + self.nudge);
+        self.t = sphere.max(self.t + cell_exit + self.nudge);
         if self.t.is_finite() {
             Step::Continue
         } else {
@@ -259,14 +266,10 @@ impl Ray {
     }
 }
 
-/// Below this gap (m) the march finishes with Newton steps.
-const NEWTON_GAP: f64 = 2.0;
+/// Posts a step goes past a cell's or block's edge, so that the next point
+/// is in the next one (f64 keeps 1e-12 posts at these coordinates).
+const NUDGE_POSTS: f64 = 1e-7;
 
-/// Posts per block side.
-const BLOCK: usize = 16;
-/// Rays stop within this height of the terrain, m (5 cm: a hundredth of a
-/// pixel at the nominal altitude).
-const HIT_TOLERANCE: f64 = 0.05;
 /// A ray that needs more steps than this is called a miss (grazing rays).
 const MAX_STEPS: usize = 400;
 
@@ -274,45 +277,13 @@ impl<'w> FrameRenderer<'w> {
     /// A renderer for `width` x `height` frames of `world` through `camera`.
     pub fn new(world: &'w World, camera: PinholeCamera, width: usize, height: usize) -> Self {
         let dem = &world.dem;
-        let blocks_x = dem.width.div_ceil(BLOCK);
-        let blocks_y = dem.height.div_ceil(BLOCK);
-        let mut blocks = Vec::with_capacity(blocks_x * blocks_y);
-        for by in 0..blocks_y {
-            for bx in 0..blocks_x {
-                // Bilinear values inside the block use posts up to one past it.
-                let (c0, c1) = (bx * BLOCK, ((bx + 1) * BLOCK).min(dem.width - 1));
-                let (r0, r1) = (by * BLOCK, ((by + 1) * BLOCK).min(dem.height - 1));
-                let (mut max, mut diff_x, mut diff_y) = (f64::NEG_INFINITY, 0f64, 0f64);
-                for r in r0..=r1 {
-                    for c in c0..=c1 {
-                        let h = dem.at(c, r) as f64;
-                        max = max.max(h);
-                        if c < c1 {
-                            diff_x = diff_x.max((dem.at(c + 1, r) as f64 - h).abs());
-                        }
-                        if r < r1 {
-                            diff_y = diff_y.max((dem.at(c, r + 1) as f64 - h).abs());
-                        }
-                    }
-                }
-                // 1% over the bound for rounding.
-                let (slope_x, slope_y) =
-                    (diff_x / dem.geo.pixel * 1.01, diff_y / dem.geo.pixel * 1.01);
-                blocks.push(Block {
-                    max,
-                    slope_x,
-                    slope_y,
-                });
-            }
-        }
         let (bottom, top) = world.height_range();
         Self {
             world,
             camera,
             width,
             height,
-            blocks,
-            blocks_x,
+            bounds: BoundPyramid::new(dem),
             top: top + 1.0,
             bottom,
             threads: 1,
@@ -394,63 +365,61 @@ impl<'w> FrameRenderer<'w> {
         Some((value + 0.5) as u8)
     }
 
-    /// Bilinear height at post coordinates `(u, v)` inside the model.
-    #[inline]
-    fn height_at(&self, u: f64, v: f64) -> f64 {
-        self.world
-            .dem
-            .sample_centres(u, v)
-            .unwrap_or(f64::NEG_INFINITY)
-    }
-
-    /// The highest terrain any ray through the image points `corners` (and
-    /// the convex hull between them) can meet: the highest block under the
-    /// footprint between the top and the bottom of the terrain. At any height
-    /// the rays' footprint is the polygon of the corner rays, so the bounding
-    /// box of the corners at the two heights holds every ray. Rays start there
-    /// instead of at the world's highest point, which saves the steps over
-    /// empty blocks; `render` asks it per image row, a thin strip.
-    fn top_under(&self, pose: &CameraPose, corners: &[(f64, f64)]) -> f64 {
+    /// The band of heights in which the rays through the image points
+    /// `corners` (and every ray between them) can first meet the terrain,
+    /// with slope bounds over the region they cross there; `None` when the
+    /// packet march cannot take them (a ray not descending, the region
+    /// leaving the model, the camera not above the band).
+    ///
+    /// At any height the rays' footprint is the convex hull of the corner
+    /// rays' points, so between two heights the bounding box of the corners'
+    /// points at both holds every ray. Starting from the whole model's range,
+    /// the terrain's range over that box narrows the band, which narrows the
+    /// box: a few rounds bring the band to the terrain under the tile.
+    fn tile_band(&self, centre: &Vector3<f64>, corners: &[Vector3<f64>; 4]) -> Option<Band> {
+        if corners.iter().any(|d| d.z >= 0.0) || centre.z <= self.bottom {
+            return None;
+        }
         let dem = &self.world.dem;
-        let bottom = self.bottom;
-        let (mut u0, mut v0, mut u1, mut v1) = (
-            f64::INFINITY,
-            f64::INFINITY,
-            f64::NEG_INFINITY,
-            f64::NEG_INFINITY,
-        );
-        for &(x, y) in corners {
-            let d = pose.rotation.transpose() * self.camera.back_project(&Vector2::new(x, y));
-            if d.z >= 0.0 || pose.centre.z <= self.top {
-                return self.top;
+        let o = self.origin(centre, self.top);
+        let (last_u, last_v) = ((dem.width - 2) as f64, (dem.height - 2) as f64);
+        let (mut top, mut bottom) = (self.top.min(centre.z), self.bottom);
+        let mut slopes = (f64::INFINITY, f64::INFINITY);
+        for _ in 0..6 {
+            let (mut u0, mut v0, mut u1, mut v1) = (
+                f64::INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::NEG_INFINITY,
+            );
+            for d in corners {
+                for z in [top, bottom] {
+                    let t = (z - o.z) / d.z;
+                    let (u, v) = (o.u0 + t * d.x * o.inv_pixel, o.v0 - t * d.y * o.inv_pixel);
+                    u0 = u0.min(u);
+                    v0 = v0.min(v);
+                    u1 = u1.max(u);
+                    v1 = v1.max(v);
+                }
             }
-            for z in [self.top, bottom] {
-                let p = pose.centre + d * ((z - pose.centre.z) / d.z);
-                let (e, n) = self.world.to_crs(p.x, p.y);
-                let (u, v) = (
-                    (e - dem.geo.origin_e) / dem.geo.pixel - 0.5,
-                    (dem.geo.origin_n - n) / dem.geo.pixel - 0.5,
-                );
-                u0 = u0.min(u);
-                v0 = v0.min(v);
-                u1 = u1.max(u);
-                v1 = v1.max(v);
+            // The bilinear surface at u reads the post after it.
+            if !(u0 >= 0.0 && v0 >= 0.0 && u1 < last_u && v1 < last_v) {
+                return None;
             }
+            let b = self.bounds.over_posts(u0, u1, v0, v1);
+            slopes = (b.slope_x, b.slope_y);
+            let (new_top, new_bottom) = (b.max.min(top), b.min.max(bottom));
+            if new_top >= top && new_bottom <= bottom {
+                break;
+            }
+            (top, bottom) = (new_top, new_bottom);
         }
-        let blocks_y = self.blocks.len() / self.blocks_x;
-        let clamp_block = |v: f64, n: usize| ((v.max(0.0) as usize) / BLOCK).min(n - 1);
-        let (bx0, bx1) = (
-            clamp_block(u0, self.blocks_x),
-            clamp_block(u1 + 1.0, self.blocks_x),
-        );
-        let (by0, by1) = (clamp_block(v0, blocks_y), clamp_block(v1 + 1.0, blocks_y));
-        let mut top = f64::NEG_INFINITY;
-        for by in by0..=by1 {
-            for bx in bx0..=bx1 {
-                top = top.max(self.blocks[by * self.blocks_x + bx].max);
-            }
-        }
-        (top + 1.0).min(self.top)
+        (centre.z > top && top >= bottom).then_some(Band {
+            top,
+            bottom,
+            slope_x: slopes.0,
+            slope_y: slopes.1,
+        })
     }
 
     /// True when the world point `r` (on or near the terrain) is seen from
@@ -474,19 +443,15 @@ impl<'w> FrameRenderer<'w> {
     /// row-major), the caller's buffer: the source stage passes a loaned
     /// shared-memory sample here.
     pub fn render(&self, pose: &CameraPose, out: &mut [u8]) -> Result<RenderStats, RenderError> {
-        let expected = self.width * self.height;
-        if out.len() != expected {
-            return Err(RenderError::BufferSize {
-                got: out.len(),
-                expected,
-                width: self.width,
-                height: self.height,
-            });
-        }
+        self.check_buffer(out)?;
         if self.threads == 1 {
             return Ok(self.render_rows(pose, 0, out));
         }
-        let rows_per = self.height.div_ceil(self.threads);
+        // Whole tiles per thread, so a frame does not depend on the thread count.
+        let rows_per = self
+            .height
+            .div_ceil(self.threads)
+            .next_multiple_of(TILE_ROWS);
         let mut total = RenderStats::default();
         std::thread::scope(|scope| {
             let handles: Vec<_> = out
@@ -499,68 +464,194 @@ impl<'w> FrameRenderer<'w> {
                 total.hits += s.hits;
                 total.misses += s.misses;
                 total.steps += s.steps;
+                total.scalar += s.scalar;
             }
         });
         Ok(total)
     }
 
-    /// Renders the rows from `first_row` into `out` (whole rows).
+    /// Renders every pixel with the scalar march, one ray at a time: the
+    /// reference the tiled packet renderer is tested and benchmarked against.
+    pub fn render_reference(
+        &self,
+        pose: &CameraPose,
+        out: &mut [u8],
+    ) -> Result<RenderStats, RenderError> {
+        self.check_buffer(out)?;
+        let mut stats = RenderStats::default();
+        for (row, line) in out.chunks_exact_mut(self.width).enumerate() {
+            for (col, pixel) in line.iter_mut().enumerate() {
+                let d = pose.rotation.transpose()
+                    * self
+                        .camera
+                        .back_project(&Vector2::new(col as f64, row as f64));
+                *pixel = self.shade_scalar(&pose.centre, &d, &mut stats);
+            }
+        }
+        Ok(stats)
+    }
+
+    fn check_buffer(&self, out: &[u8]) -> Result<(), RenderError> {
+        let expected = self.width * self.height;
+        if out.len() != expected {
+            return Err(RenderError::BufferSize {
+                got: out.len(),
+                expected,
+                width: self.width,
+                height: self.height,
+            });
+        }
+        Ok(())
+    }
+
+    /// One pixel by the scalar march along `d` from `centre`, counted in `stats`.
+    fn shade_scalar(&self, centre: &Vector3<f64>, d: &Vector3<f64>, stats: &mut RenderStats) -> u8 {
+        let mut ray = Ray::new(&self.origin(centre, self.top), d);
+        let outcome = loop {
+            match ray.step(self) {
+                Step::Continue => {}
+                done => break done,
+            }
+        };
+        stats.steps += ray.steps;
+        stats.scalar += 1;
+        let value = match outcome {
+            Step::Hit => {
+                let (u, v) = ray.post();
+                self.camera_at_post(u, v)
+            }
+            _ => None,
+        };
+        stats.count(value)
+    }
+
+    /// Renders the rows from `first_row` (a multiple of `TILE_ROWS`) into
+    /// `out` (whole rows), with the widest vector unit the CPU has.
     fn render_rows(&self, pose: &CameraPose, first_row: usize, out: &mut [u8]) -> RenderStats {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, the one feature the function is compiled for.
+            return unsafe { self.render_rows_avx2(pose, first_row, out) };
+        }
+        self.render_rows_portable(pose, first_row, out)
+    }
+
+    /// `render_rows_portable` compiled for AVX2 (8 lanes of f32 a register).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn render_rows_avx2(
+        &self,
+        pose: &CameraPose,
+        first_row: usize,
+        out: &mut [u8],
+    ) -> RenderStats {
+        self.render_rows_portable(pose, first_row, out)
+    }
+
+    /// Renders tile by tile: each row of a tile is one packet of rays.
+    #[inline(always)]
+    fn render_rows_portable(
+        &self,
+        pose: &CameraPose,
+        first_row: usize,
+        out: &mut [u8],
+    ) -> RenderStats {
         let mut stats = RenderStats::default();
         let at = pose.rotation.transpose();
-        let last_col = (self.width - 1) as f64;
-        // Ray directions are linear in the pixel: d = at (K⁻¹ [col; row; 1]), so
-        // a row starts at one direction and adds a constant per column.
+        // Ray directions are linear in the pixel: d = Aᵀ K⁻¹ [col; row; 1].
         let step_col = at.column(0) / self.camera.fx;
-        // March LANES rays of a row together: each ray's steps form a chain of
-        // dependent loads and arithmetic, and interleaving independent chains
-        // lets the processor overlap them.
-        for (k, line) in out.chunks_exact_mut(self.width).enumerate() {
-            let row = first_row + k;
-            let start = self.top_under(pose, &[(0.0, row as f64), (last_col, row as f64)]);
-            let origin = self.origin(&pose.centre, start);
-            let row_start = at * self.camera.back_project(&Vector2::new(0.0, row as f64));
-            for (chunk, pixels) in line.chunks_mut(LANES).enumerate() {
-                let mut rays: [Ray; LANES] = std::array::from_fn(|k| {
-                    Ray::new(
-                        &origin,
-                        &(row_start + step_col * ((chunk * LANES + k) as f64)),
-                    )
-                });
-                let mut outcome = [Step::Continue; LANES];
-                let mut pending = pixels.len();
-                while pending > 0 {
-                    for k in 0..pixels.len() {
-                        if outcome[k] == Step::Continue {
-                            outcome[k] = rays[k].step(self);
-                            if outcome[k] != Step::Continue {
-                                pending -= 1;
+        let direction = |col: usize, row: usize| {
+            at * self
+                .camera
+                .back_project(&Vector2::new(col as f64, row as f64))
+        };
+        let origin = self.origin(&pose.centre, self.top);
+        let dem = &self.world.dem;
+        let heights = Heights::new(&dem.data, dem.width, dem.height);
+        let rows = out.len() / self.width;
+        for tile_row in (0..rows).step_by(TILE_ROWS) {
+            let tile_rows = TILE_ROWS.min(rows - tile_row);
+            let (r0, r1) = (first_row + tile_row, first_row + tile_row + tile_rows - 1);
+            for c0 in (0..self.width).step_by(LANES) {
+                let n = LANES.min(self.width - c0);
+                let c1 = c0 + n - 1;
+                let corners = [
+                    direction(c0, r0),
+                    direction(c1, r0),
+                    direction(c0, r1),
+                    direction(c1, r1),
+                ];
+                let band = heights
+                    .as_ref()
+                    .and_then(|h| Some((h, self.tile_band(&pose.centre, &corners)?)));
+                for r in 0..tile_rows {
+                    let row = r0 + r;
+                    let start = (tile_row + r) * self.width + c0;
+                    let pixels = &mut out[start..start + n];
+                    let first = direction(c0, row);
+                    let ray = |k: usize| first + step_col * (k.min(n - 1) as f64);
+                    let Some((heights, band)) = band else {
+                        for (k, pixel) in pixels.iter_mut().enumerate() {
+                            *pixel = self.shade_scalar(&pose.centre, &ray(k), &mut stats);
+                        }
+                        continue;
+                    };
+                    let packet = Packet {
+                        origin: [origin.u0 as f32, origin.v0 as f32, origin.z as f32],
+                        du: std::array::from_fn(|k| (ray(k).x * origin.inv_pixel) as f32),
+                        dv: std::array::from_fn(|k| (-ray(k).y * origin.inv_pixel) as f32),
+                        dz: std::array::from_fn(|k| ray(k).z as f32),
+                    };
+                    let hits = packet::march(heights, &packet, &band, dem.geo.pixel);
+                    stats.steps += hits.lookups;
+                    let shades = self.shade_packet(&hits);
+                    for (k, pixel) in pixels.iter_mut().enumerate() {
+                        *pixel = match shades[k] {
+                            Some(v) => stats.count(Some(v)),
+                            // Left by the packet march: the scalar one decides.
+                            None if !hits.done[k] => {
+                                self.shade_scalar(&pose.centre, &ray(k), &mut stats)
                             }
-                        }
+                            None => stats.count(None),
+                        };
                     }
-                }
-                for k in 0..pixels.len() {
-                    stats.steps += rays[k].steps;
-                    let value = match outcome[k] {
-                        Step::Hit => {
-                            let (u, v) = rays[k].post();
-                            self.camera_at_post(u, v)
-                        }
-                        _ => None,
-                    };
-                    pixels[k] = match value {
-                        Some(v) => {
-                            stats.hits += 1;
-                            v
-                        }
-                        None => {
-                            stats.misses += 1;
-                            0
-                        }
-                    };
                 }
             }
         }
         stats
+    }
+
+    /// The camera-side orthophoto, bilinear, at a packet's hits; `None` for
+    /// rays not done and hits outside the orthophoto.
+    #[inline(always)]
+    fn shade_packet(&self, hits: &packet::PacketHits) -> [Option<u8>; LANES] {
+        let (k, off_u, off_v) = self.post_to_camera;
+        let image = &self.world.camera;
+        let (last_x, last_y) = ((image.width - 2) as f32, (image.height - 2) as f32);
+        let mut value = [0f32; LANES];
+        let mut inside = [false; LANES];
+        for l in 0..LANES {
+            let x = hits.u[l] * k as f32 + off_u as f32;
+            let y = hits.v[l] * k as f32 + off_v as f32;
+            inside[l] =
+                hits.done[l] && x >= 0.0 && y >= 0.0 && x < last_x + 1.0 && y < last_y + 1.0;
+            let (c, r) = (x.clamp(0.0, last_x) as usize, y.clamp(0.0, last_y) as usize);
+            let i = r * image.width + c;
+            let data = &image.data;
+            debug_assert!(i + image.width + 1 < data.len());
+            // SAFETY: c <= width - 2 and r <= height - 2 keep all four pixels inside.
+            let (a, b, cc, d) = unsafe {
+                (
+                    *data.get_unchecked(i) as f32,
+                    *data.get_unchecked(i + 1) as f32,
+                    *data.get_unchecked(i + image.width) as f32,
+                    *data.get_unchecked(i + image.width + 1) as f32,
+                )
+            };
+            let (fx, fy) = (x - c as f32, y - r as f32);
+            let top = a + (b - a) * fx;
+            value[l] = top + (cc + (d - cc) * fx - top) * fy;
+        }
+        std::array::from_fn(|l| inside[l].then(|| (value[l] + 0.5) as u8))
     }
 }

@@ -184,3 +184,102 @@ fn a_wrong_buffer_size_is_an_error() {
     assert!(r.render(&pose, &mut vec![0u8; 64 * 47]).is_err());
     assert!(r.render(&pose, &mut vec![0u8; 64 * 48]).is_ok());
 }
+
+/// How a frame of the packet renderer compares with the scalar reference's.
+/// Both march exactly to the same crossings (f32 lanes against f64), so
+/// they may differ by rounding only: at most one gray level, except where a
+/// ray grazes an edge and one of them rounds to the other side (at most 1 in
+/// 10^4 pixels, and the hit counts within 10).
+fn compare(r: &FrameRenderer<'_>, pose: &CameraPose) -> (lodestar_render::RenderStats, f64, usize) {
+    let (w, h) = r.size();
+    let (mut fast, mut slow) = (vec![0u8; w * h], vec![0u8; w * h]);
+    let stats = r.render(pose, &mut fast).unwrap();
+    let reference = r.render_reference(pose, &mut slow).unwrap();
+    let within = fast
+        .iter()
+        .zip(&slow)
+        .filter(|(a, b)| a.abs_diff(**b) <= 1)
+        .count();
+    let hit_difference = stats.hits.abs_diff(reference.hits);
+    (stats, within as f64 / (w * h) as f64, hit_difference)
+}
+
+#[test]
+fn the_packet_renderer_matches_the_scalar_reference() {
+    // Rolling relief under a texture that changes by up to 15 gray levels a
+    // metre, so a hit misplaced by a few centimetres already shows.
+    let relief = |x: f64, y: f64| 150.0 + 60.0 * (x / 170.0).sin() * (y / 230.0).cos();
+    let texture = |x: f64, y: f64| (128.0 + 100.0 * (x / 7.0).sin() * (y / 5.0).cos()) as u8;
+    let w = world(1000.0, 2.0, relief, texture);
+    let r = FrameRenderer::new(&w, camera(), 640, 480).with_threads(2);
+    let tilt = |pose: CameraPose, roll: f64, pitch: f64| {
+        CameraPose::new(
+            Rotation3::new(Vector3::new(roll, pitch, 0.0)).into_inner() * pose.rotation,
+            pose.centre,
+        )
+    };
+    let nadir = tilt(
+        CameraPose::looking_down(Vector3::new(10.0, -5.0, 1000.0), 0.4),
+        0.05,
+        -0.08,
+    );
+    // 35 degrees off nadir, low: long rays over the hills.
+    let oblique = tilt(
+        CameraPose::looking_down(Vector3::new(-200.0, 100.0, 450.0), 2.0),
+        0.6,
+        0.1,
+    );
+    // Over the edge of the world: part of the frame sees nothing.
+    let edge = CameraPose::looking_down(Vector3::new(880.0, 0.0, 700.0), 0.0);
+    for (name, pose) in [("nadir", nadir), ("oblique", oblique), ("edge", edge)] {
+        let (stats, within, hit_difference) = compare(&r, &pose);
+        assert!(
+            within >= 0.9999,
+            "{name}: {:.4}% of pixels within one gray level",
+            100.0 * within
+        );
+        assert!(
+            hit_difference <= 10,
+            "{name}: hits differ by {hit_difference}"
+        );
+        match name {
+            "nadir" | "oblique" => assert_eq!(stats.scalar, 0, "{name}: packets take every ray"),
+            _ => assert!(
+                stats.scalar > 0 && stats.scalar < 640 * 480 && stats.misses > 1000,
+                "edge: tiles off the world go to the scalar march ({stats:?})"
+            ),
+        }
+    }
+    // Occlusion: the oblique view across the 300 m wall.
+    let wall = |x: f64, _y: f64| {
+        if (100.0..130.0).contains(&x) {
+            300.0
+        } else {
+            0.0
+        }
+    };
+    let w = world(600.0, 2.0, wall, texture);
+    let r = FrameRenderer::new(&w, camera(), 640, 480);
+    let centre = Vector3::new(-150.0, 0.0, 500.0);
+    let z_c = (Vector3::new(75.0, 0.0, 0.0) - centre).normalize();
+    let x_c = Vector3::y().cross(&z_c).normalize();
+    let y_c = z_c.cross(&x_c);
+    let pose = CameraPose::new(
+        nalgebra::Matrix3::from_rows(&[x_c.transpose(), y_c.transpose(), z_c.transpose()]),
+        centre,
+    );
+    let (stats, within, hit_difference) = compare(&r, &pose);
+    assert!(
+        within >= 0.9999,
+        "wall: {:.4}% within one gray level",
+        100.0 * within
+    );
+    assert!(
+        hit_difference <= 10,
+        "wall: hits differ by {hit_difference}"
+    );
+    assert!(
+        stats.scalar < 640 * 480 / 2,
+        "wall: most rays in packets ({stats:?})"
+    );
+}
