@@ -283,3 +283,25 @@ fn the_packet_renderer_matches_the_scalar_reference() {
         "wall: most rays in packets ({stats:?})"
     );
 }
+
+#[test]
+fn odd_frame_sizes_and_thread_counts_render_like_the_reference() {
+    // 101 x 37: a partial packet at the end of every row, a partial tile at
+    // the bottom, and three threads over 16, 16 and 5 rows.
+    let relief = |x: f64, y: f64| 40.0 * (x / 90.0).sin() + 25.0 * (y / 60.0).cos();
+    let texture = |x: f64, y: f64| (128.0 + 100.0 * (x / 7.0).sin() * (y / 5.0).cos()) as u8;
+    let w = world(400.0, 2.0, relief, texture);
+    let camera = PinholeCamera::new(90.0, 90.0, 50.0, 18.0);
+    let r = FrameRenderer::new(&w, camera, 101, 37).with_threads(3);
+    let pose = CameraPose::looking_down(Vector3::new(5.0, 8.0, 300.0), 1.1);
+    let (stats, within, hit_difference) = compare(&r, &pose);
+    assert_eq!(stats.hits, 101 * 37);
+    assert_eq!(stats.scalar, 0, "packets take every ray");
+    assert!(within >= 0.9999 && hit_difference == 0, "{within}");
+    // The same frame on one thread.
+    let one = FrameRenderer::new(&w, camera, 101, 37);
+    let (mut a, mut b) = (vec![0u8; 101 * 37], vec![0u8; 101 * 37]);
+    r.render(&pose, &mut a).unwrap();
+    one.render(&pose, &mut b).unwrap();
+    assert_eq!(a, b, "a frame does not depend on the thread count");
+}
