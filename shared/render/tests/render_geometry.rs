@@ -125,16 +125,30 @@ fn a_world_point_is_rendered_where_it_projects() {
     }
 }
 
+/// Flat ground at 0 with a 300 m wall at 100 < x < 130.
+fn wall(x: f64, _y: f64) -> f64 {
+    if (100.0..130.0).contains(&x) {
+        300.0
+    } else {
+        0.0
+    }
+}
+
+/// Camera 500 m up over x = -150, looking obliquely at (75, 0, 0) across the wall.
+fn wall_view() -> CameraPose {
+    let centre = Vector3::new(-150.0, 0.0, 500.0);
+    let z_c = (Vector3::new(75.0, 0.0, 0.0) - centre).normalize();
+    let x_c = Vector3::y().cross(&z_c).normalize();
+    let y_c = z_c.cross(&x_c);
+    CameraPose::new(
+        nalgebra::Matrix3::from_rows(&[x_c.transpose(), y_c.transpose(), z_c.transpose()]),
+        centre,
+    )
+}
+
 #[test]
 fn points_behind_a_ridge_are_hidden() {
-    // Flat ground at 0 with a 300 m wall at 100 < x < 130 (texture 200, ground 50).
-    let wall = |x: f64, _y: f64| {
-        if (100.0..130.0).contains(&x) {
-            300.0
-        } else {
-            0.0
-        }
-    };
+    // Texture 200 on the wall, 50 on the ground.
     let w = world(600.0, 2.0, wall, |x, _| {
         if (100.0..130.0).contains(&x) {
             200
@@ -143,15 +157,7 @@ fn points_behind_a_ridge_are_hidden() {
         }
     });
     let r = FrameRenderer::new(&w, camera(), 640, 480);
-    // Camera 500 m up over x = -150, looking obliquely at (75, 0, 0).
-    let centre = Vector3::new(-150.0, 0.0, 500.0);
-    let z_c = (Vector3::new(75.0, 0.0, 0.0) - centre).normalize();
-    let x_c = Vector3::y().cross(&z_c).normalize();
-    let y_c = z_c.cross(&x_c);
-    let pose = CameraPose::new(
-        nalgebra::Matrix3::from_rows(&[x_c.transpose(), y_c.transpose(), z_c.transpose()]),
-        centre,
-    );
+    let pose = wall_view();
     let hidden = Vector3::new(200.0, 0.0, 0.0);
     let seen = Vector3::new(20.0, 0.0, 0.0);
     assert!(camera()
@@ -251,23 +257,9 @@ fn the_packet_renderer_matches_the_scalar_reference() {
         }
     }
     // Occlusion: the oblique view across the 300 m wall.
-    let wall = |x: f64, _y: f64| {
-        if (100.0..130.0).contains(&x) {
-            300.0
-        } else {
-            0.0
-        }
-    };
     let w = world(600.0, 2.0, wall, texture);
     let r = FrameRenderer::new(&w, camera(), 640, 480);
-    let centre = Vector3::new(-150.0, 0.0, 500.0);
-    let z_c = (Vector3::new(75.0, 0.0, 0.0) - centre).normalize();
-    let x_c = Vector3::y().cross(&z_c).normalize();
-    let y_c = z_c.cross(&x_c);
-    let pose = CameraPose::new(
-        nalgebra::Matrix3::from_rows(&[x_c.transpose(), y_c.transpose(), z_c.transpose()]),
-        centre,
-    );
+    let pose = wall_view();
     let (stats, within, hit_difference) = compare(&r, &pose);
     assert!(
         within >= 0.9999,
