@@ -168,9 +168,12 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
     }
 
     // The plain flight: every frame served by every stage, none lost, and the
-    // accuracy of the earlier issues' default scenario (bearing-only Monte
-    // Carlo: position RMSE 19.9 m over whole flights, closed-loop tracking
-    // RMSE 27 m) held with images in the loop.
+    // accuracy with images in the loop. Measured on this flight: position
+    // RMSE 8.4 m, tracking RMSE 8.3 m, largest error 25.5 m, ANEES 0.67 (6.9-9.0 m
+    // and ANEES 0.99-1.40 over the whole route for seeds 1-3). The bounds
+    // leave about 1.5x; taking each fix's bearings one at a time (RMSE 15.1 m,
+    // tracking 19.8 m, ANEES 4.9 here) fails them. ANEES within [0.3, 2]: honest,
+    // allowing for the few independent samples a 32 s flight's errors hold.
     let r = report(&plain);
     assert_eq!(r["mode"], "lockstep");
     assert_eq!(r["frames"], 321, "{r}");
@@ -193,10 +196,11 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
         }
     }
     let a = &r["accuracy"];
-    assert!(num(&a["position_rmse_m"]) <= 20.0, "{a}");
-    assert!(num(&a["tracking_rmse_m"]) <= 27.0, "{a}");
-    assert!(num(&a["max_position_error_m"]) <= 60.0, "{a}");
-    // Most frames over the map give a fix (measured: 268 of 321).
+    assert!(num(&a["position_rmse_m"]) <= 12.0, "{a}");
+    assert!(num(&a["tracking_rmse_m"]) <= 12.0, "{a}");
+    assert!(num(&a["max_position_error_m"]) <= 40.0, "{a}");
+    assert!((0.3..=2.0).contains(&num(&a["anees"])), "{a}");
+    // Most frames over the map give a fix (measured: 272 of 321).
     assert!(num(&a["fixes"]) >= 0.7 * 321.0, "{a}");
     assert!(num(&r["end_to_end"]["count"]) >= 321.0, "{r}");
 

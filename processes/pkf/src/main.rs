@@ -9,7 +9,9 @@ use std::collections::VecDeque;
 use std::time::Duration;
 
 use anyhow::{ensure, Result};
-use lodestar_filter::{Bearing, BearingNoise, ElevationForm, Estimate, Pkf, Timeline};
+use lodestar_filter::{
+    Bearing, BearingFrame, BearingNoise, ElevationForm, Estimate, Pkf, Timeline,
+};
 use lodestar_messages::{EstimateMsg, Fix, FixStatus, Stamp, Tick};
 use lodestar_stage::{main_of, now_ns, Context, Flow, Harness, Input, Mode, Output, Stage, Topic};
 use nalgebra::{Matrix6, Vector3, Vector6};
@@ -195,7 +197,13 @@ impl PkfStage {
                     tan_sigma: Some(b.tan_sigma),
                 })
                 .collect();
-            match timeline.correct(tick, &bearings) {
+            let a = &f.attitude_covariance;
+            let attitude = nalgebra::Matrix3::from_fn(|i, j| a[i][j]);
+            let frame = BearingFrame {
+                bearings,
+                attitude_covariance: (attitude != nalgebra::Matrix3::zeros()).then_some(attitude),
+            };
+            match timeline.correct_frame(tick, &frame) {
                 Ok(c) => {
                     self.bearings_accepted += c.accepted as u64;
                     self.bearings_rejected += c.rejected.len() as u64;

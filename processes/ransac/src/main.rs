@@ -83,16 +83,32 @@ impl Stage for Ransac {
         };
         match estimate_pose(&self.camera, &pixels, &points, &options, prior.as_ref()) {
             Ok(pose_fix) => {
-                let attitude_sigma = pose_fix
+                // The attitude's error as a world-frame rotation: the fix's
+                // covariance is of ω in A ← exp([ω]×) A, and d = Aᵀ ray moves
+                // by d × (Aᵀ ω).
+                let a = pose_fix.pose.rotation;
+                let attitude_world = pose_fix
                     .covariance
-                    .map_or(config.camera.attitude_sigma, |c| {
-                        (c.fixed_view::<3, 3>(0, 0).trace() / 3.0).max(0.0).sqrt()
-                    });
+                    .map(|c| a.transpose() * c.fixed_view::<3, 3>(0, 0) * a);
+                let shared = config.shared_attitude_error && attitude_world.is_some();
+                let attitude_sigma = attitude_world.map_or(config.camera.attitude_sigma, |c| {
+                    (c.trace() / 3.0).max(0.0).sqrt()
+                });
                 let noise = FixNoise {
                     pixel_sigma: config.pixel_sigma.max(pose_fix.rms_px)
                         * config.bearing_sigma_scale,
-                    attitude_sigma: attitude_sigma * config.bearing_sigma_scale,
+                    // Shared: the filter adds it once for the whole frame.
+                    attitude_sigma: if shared {
+                        0.0
+                    } else {
+                        attitude_sigma * config.bearing_sigma_scale
+                    },
                 };
+                if let (true, Some(c)) = (shared, attitude_world) {
+                    let c = c * config.bearing_sigma_scale.powi(2);
+                    fix.attitude_covariance =
+                        std::array::from_fn(|i| std::array::from_fn(|j| c[(i, j)]));
+                }
                 let bearings = fix_bearings(
                     &self.camera,
                     &pose_fix.pose,
@@ -106,7 +122,6 @@ impl Stage for Ransac {
                 fix.iterations = pose_fix.iterations as u32;
                 fix.gated = pose_fix.gated_count as u32;
                 fix.rms_px = pose_fix.rms_px;
-                let a = pose_fix.pose.rotation;
                 fix.rotation = std::array::from_fn(|i| std::array::from_fn(|j| a[(i, j)]));
                 fix.centre = pose_fix.pose.centre.into();
                 if let Some(c) = pose_fix.covariance {

@@ -21,7 +21,7 @@ pub mod timeline;
 pub mod ukf;
 mod update;
 
-pub use measurement::{Bearing, BearingNoise};
+pub use measurement::{Bearing, BearingFrame, BearingNoise};
 pub use pkf::{ElevationForm, Pkf};
 pub use timeline::{Timeline, TimelineError};
 
@@ -114,6 +114,11 @@ pub trait BearingFilter {
     }
     /// Correction with all bearings of one frame, taken one landmark at a time.
     fn correct(&self, estimate: &Estimate, bearings: &[Bearing]) -> Correction;
+    /// Correction with a frame whose bearings may share an attitude error;
+    /// filters that do not model it treat the bearings as independent.
+    fn correct_frame(&self, estimate: &Estimate, frame: &BearingFrame) -> Correction {
+        self.correct(estimate, &frame.bearings)
+    }
 }
 
 /// Corrects with each bearing in turn through `step`, collecting rejections:

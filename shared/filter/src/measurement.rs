@@ -1,6 +1,6 @@
 //! Bearings to landmarks and their noise (paper sec. 3.2, eq. 3).
 
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Vector3};
 
 /// One bearing: the landmark's map position and the measured azimuth and
 /// elevation from the camera to it (DESIGN.md: `phi = atan2(d_y, d_x)`,
@@ -53,4 +53,27 @@ pub struct BearingNoise {
     pub tan_phi_sigma: f64,
     /// `σ_lambda`: standard deviation of the error of `tan lambda`.
     pub tan_lambda_sigma: f64,
+}
+
+/// One frame's bearings and the error they share: a camera fix turns every
+/// keypoint into a bearing with the fix's attitude, so the attitude's error
+/// moves all of them together.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct BearingFrame {
+    /// The bearings; their `tan_sigma` holds their own (independent) part.
+    pub bearings: Vec<Bearing>,
+    /// Covariance of the small world-frame rotation `ω` that turns every
+    /// true direction `d` into the measured `d + d × ω`, rad²; `None` when
+    /// the bearings' errors are independent.
+    pub attitude_covariance: Option<Matrix3<f64>>,
+}
+
+impl BearingFrame {
+    /// Bearings with independent errors.
+    pub fn independent(bearings: Vec<Bearing>) -> Self {
+        Self {
+            bearings,
+            attitude_covariance: None,
+        }
+    }
 }

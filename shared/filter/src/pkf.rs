@@ -30,14 +30,22 @@
 //! `H` is the unit vector normal to the line of sight in its vertical plane,
 //! and whose azimuth error enters only at second order. The Monte Carlo runs
 //! report both.
+//!
+//! Bearings made from one camera fix are not independent: each is a
+//! keypoint's ray turned by the fix's attitude, whose error turns all of
+//! them together. [`Pkf::correct_jointly`] takes such a frame in one update
+//! whose noise covariance adds that shared part, `L Σ_ω Lᵀ`, to the pairs'
+//! own `R` (the paper's filter, eq. 19-21, with the frame's pairs stacked).
+//! Taken one at a time as independent, the shared error would shrink with
+//! the number of bearings and the covariance would be overconfident.
 
 use lodestar_flight::MotionModel;
-use nalgebra::{Matrix2, Matrix2x6, Vector2};
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix2x6, Matrix3, RowVector3, Vector2, Vector3};
 
 use crate::update::joseph_update;
 use crate::{
-    check_bearing, correct_sequentially, Bearing, BearingFilter, BearingNoise, Correction,
-    Estimate, Rejection,
+    check_bearing, correct_sequentially, symmetrize, Bearing, BearingFilter, BearingFrame,
+    BearingNoise, Correction, Estimate, Rejection,
 };
 
 /// Which pseudo-measurement carries the elevation.
@@ -135,6 +143,100 @@ impl Pkf {
         let r = Matrix2::new(r_phi, r_cross, r_cross, r_lambda);
         Ok(PseudoMeasurement { h, innovation, r })
     }
+
+    /// How a small world-frame rotation `ω` of the bearing's direction
+    /// (`d → d + d × ω`) moves the pair's noise `n = m - H X`, at `prior`:
+    /// the rows `∂n/∂ω`. To first order the azimuth pair moves by `-D δφ cos λ`
+    /// and the elevation pair by `-D δλ` (range form) or `-D sin φ δλ` (eq. 6),
+    /// `D` the predicted distance to the landmark, with `δφ cos λ = e_φ · δd`
+    /// and `δλ = e_λ · δd` along the unit vectors of growing azimuth and
+    /// elevation.
+    fn attitude_rows(&self, prior: &Estimate, b: &Bearing) -> [RowVector3<f64>; 2] {
+        let (sp, cp) = b.phi.sin_cos();
+        let (sl, cl) = b.lambda.sin_cos();
+        let d = Vector3::new(cl * cp, cl * sp, sl);
+        let distance = (b.landmark - prior.position()).norm();
+        let e_phi = Vector3::new(-sp, cp, 0.0);
+        let e_lambda = Vector3::new(-sl * cp, -sl * sp, cl);
+        // e · (d × ω) = (e × d) · ω
+        let along = |e: Vector3<f64>| -distance * e.cross(&d).transpose();
+        let lambda_row = match self.elevation {
+            ElevationForm::Paper => along(e_lambda) * sp,
+            ElevationForm::Range => along(e_lambda),
+        };
+        [along(e_phi), lambda_row]
+    }
+
+    /// All bearings of a frame in one update whose noise covariance has,
+    /// beside each pair's own `R` (eq. 19), the part their common attitude
+    /// error gives every pair and every two pairs: `L Σ_ω Lᵀ`, with `L` the
+    /// stacked [`Pkf::attitude_rows`]. Taken one at a time as independent,
+    /// the shared error would shrink as if each bearing had its own.
+    pub fn correct_jointly(
+        &self,
+        prior: &Estimate,
+        bearings: &[Bearing],
+        attitude_covariance: &Matrix3<f64>,
+    ) -> Correction {
+        let mut rows = Vec::with_capacity(bearings.len());
+        let mut rejected = Vec::new();
+        for (i, b) in bearings.iter().enumerate() {
+            match self.pseudo_measurement(prior, b) {
+                Ok(m) => rows.push((i, m, self.attitude_rows(prior, b))),
+                Err(reason) => rejected.push((i, reason)),
+            }
+        }
+        let n = 2 * rows.len();
+        let unchanged = |rejected| Correction {
+            estimate: *prior,
+            accepted: 0,
+            rejected,
+        };
+        if n == 0 {
+            return unchanged(rejected);
+        }
+        let (mut h, mut y) = (DMatrix::zeros(n, 6), DVector::zeros(n));
+        let (mut r, mut l) = (DMatrix::zeros(n, n), DMatrix::zeros(n, 3));
+        for (k, (_, m, att)) in rows.iter().enumerate() {
+            h.view_mut((2 * k, 0), (2, 6)).copy_from(&m.h);
+            y.rows_mut(2 * k, 2).copy_from(&m.innovation);
+            r.view_mut((2 * k, 2 * k), (2, 2)).copy_from(&m.r);
+            l.row_mut(2 * k).copy_from(&att[0]);
+            l.row_mut(2 * k + 1).copy_from(&att[1]);
+        }
+        let sigma = DMatrix::from_column_slice(3, 3, attitude_covariance.as_slice());
+        r += &l * sigma * l.transpose();
+        let p = DMatrix::from_column_slice(6, 6, prior.p.as_slice());
+        let pht = &p * h.transpose();
+        let s = &h * &pht + &r;
+        let s = (&s + s.transpose()) * 0.5;
+        let Some(chol) = s.cholesky() else {
+            let all = rows
+                .iter()
+                .map(|(i, ..)| (*i, Rejection::SingularInnovation));
+            return unchanged(all.chain(rejected).collect());
+        };
+        // K = P Hᵀ S⁻¹ (eq. 20), P = (I - K H) P (I - K H)ᵀ + K R Kᵀ (eq. 21, Joseph).
+        let k = chol.solve(&pht.transpose()).transpose();
+        let x = prior.x + nalgebra::Vector6::from_iterator((&k * &y).iter().copied());
+        let i_kh = DMatrix::identity(6, 6) - &k * &h;
+        let p = &i_kh * p * i_kh.transpose() + &k * r * k.transpose();
+        let estimate = Estimate {
+            x,
+            p: symmetrize(&nalgebra::Matrix6::from_iterator(p.iter().copied())),
+        };
+        if !estimate.is_finite() {
+            let all = rows
+                .iter()
+                .map(|(i, ..)| (*i, Rejection::SingularInnovation));
+            return unchanged(all.chain(rejected).collect());
+        }
+        Correction {
+            estimate,
+            accepted: rows.len(),
+            rejected,
+        }
+    }
 }
 
 impl BearingFilter for Pkf {
@@ -155,5 +257,12 @@ impl BearingFilter for Pkf {
             let m = self.pseudo_measurement(current, b)?;
             joseph_update(current, &m.h, &m.innovation, &m.r)
         })
+    }
+
+    fn correct_frame(&self, estimate: &Estimate, frame: &BearingFrame) -> Correction {
+        match &frame.attitude_covariance {
+            Some(sigma) => self.correct_jointly(estimate, &frame.bearings, sigma),
+            None => self.correct(estimate, &frame.bearings),
+        }
     }
 }

@@ -13,7 +13,7 @@ use std::collections::VecDeque;
 
 use nalgebra::Vector3;
 
-use crate::{Bearing, BearingFilter, Correction, Estimate};
+use crate::{Bearing, BearingFilter, BearingFrame, Correction, Estimate};
 
 /// Why a fix could not be placed on the timeline.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
@@ -40,7 +40,7 @@ pub enum TimelineError {
 struct Entry {
     tick: u64,
     prior: Estimate,
-    frames: Vec<Vec<Bearing>>,
+    frames: Vec<BearingFrame>,
     posterior: Estimate,
     /// The acceleration applied from this tick to the next (`None` for the newest).
     command: Option<Vector3<f64>>,
@@ -133,6 +133,15 @@ impl<F: BearingFilter> Timeline<F> {
         tick: u64,
         bearings: &[Bearing],
     ) -> Result<Correction, TimelineError> {
+        self.correct_frame(tick, &BearingFrame::independent(bearings.to_vec()))
+    }
+
+    /// [`Timeline::correct`] for a frame whose bearings may share an attitude error.
+    pub fn correct_frame(
+        &mut self,
+        tick: u64,
+        frame: &BearingFrame,
+    ) -> Result<Correction, TimelineError> {
         let current = self.current_tick();
         if tick > current {
             return Err(TimelineError::InFuture { tick, current });
@@ -142,9 +151,9 @@ impl<F: BearingFilter> Timeline<F> {
             oldest: self.entries.front().map_or(current, |e| e.tick),
         })?;
         let entry = &mut self.entries[index];
-        let correction = self.filter.correct(&entry.posterior, bearings);
+        let correction = self.filter.correct_frame(&entry.posterior, frame);
         entry.posterior = correction.estimate;
-        entry.frames.push(bearings.to_vec());
+        entry.frames.push(frame.clone());
         let filter = &self.filter;
         let entries = self.entries.make_contiguous();
         for j in index + 1..entries.len() {
@@ -155,7 +164,7 @@ impl<F: BearingFilter> Timeline<F> {
             entry.prior = filter.predict(&previous.posterior, &command);
             entry.posterior = entry.prior;
             for frame in &entry.frames {
-                entry.posterior = filter.correct(&entry.posterior, frame).estimate;
+                entry.posterior = filter.correct_frame(&entry.posterior, frame).estimate;
             }
         }
         Ok(correction)

@@ -4,9 +4,11 @@
 //!
 //! A bearing's direction error has two parts: the pixel's own noise,
 //! independent between bearings, and the fix's attitude error, common to all of
-//! them. A filter that takes the bearings one at a time as independent would
-//! let the common part shrink with their number; so that `n` bearings together
-//! carry the attitude error once, each gets `n` times its variance.
+//! them. A filter that models the common part (the PKF's joint update) gets it
+//! as a covariance beside the bearings, and `FixNoise::attitude_sigma` is 0
+//! here. For a filter that takes the bearings one at a time as independent,
+//! the common part would shrink with their number; so that `n` bearings
+//! together carry the attitude error once, each gets `n` times its variance.
 
 use nalgebra::Vector3;
 

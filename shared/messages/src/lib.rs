@@ -11,7 +11,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Layout version of every message in this crate; bump it when a layout changes.
-pub const VERSION: u32 = 1;
+pub const VERSION: u32 = 2;
 
 /// Most correspondences one frame's matches message carries.
 pub const MAX_CORRESPONDENCES: usize = 512;
@@ -361,6 +361,10 @@ pub struct Fix {
     pub centre: [f64; 3],
     /// Covariance of `b`, m².
     pub centre_covariance: [[f64; 3]; 3],
+    /// Covariance of the attitude's error as a small world-frame rotation
+    /// `ω` (every bearing's direction `d` off by `d × ω`), rad²; zero when
+    /// unknown. The bearings' `tan_sigma` then hold their own errors only.
+    pub attitude_covariance: [[f64; 3]; 3],
     /// RMS reprojection error of the inliers, px.
     pub rms_px: f64,
     /// Bearings to a spread of inliers.
@@ -380,6 +384,7 @@ impl Default for Fix {
             rotation: [[0.0; 3]; 3],
             centre: [0.0; 3],
             centre_covariance: [[0.0; 3]; 3],
+            attitude_covariance: [[0.0; 3]; 3],
             rms_px: 0.0,
             bearings: [BearingMsg::default(); MAX_BEARINGS],
         }
@@ -417,6 +422,12 @@ impl Validate for Fix {
         finite_matrix("fix.rotation", &self.rotation)?;
         finite("fix.centre", &self.centre)?;
         finite_matrix("fix.centre_covariance", &self.centre_covariance)?;
+        finite_matrix("fix.attitude_covariance", &self.attitude_covariance)?;
+        if (0..3).any(|i| self.attitude_covariance[i][i] < 0.0) {
+            return Err(Invalid::OutOfRange {
+                field: "fix.attitude_covariance",
+            });
+        }
         finite("fix.rms_px", &[self.rms_px])?;
         for b in &self.bearings[..n] {
             finite("fix.bearings.landmark", &b.landmark)?;
@@ -778,6 +789,15 @@ mod tests {
         fix.bearing_count = MAX_BEARINGS as u32 + 1;
         assert!(matches!(fix.validate(), Err(Invalid::Count { .. })));
         fix.bearing_count = 1;
+        fix.attitude_covariance[1][1] = -1e-6;
+        assert_eq!(
+            fix.validate(),
+            Err(Invalid::OutOfRange {
+                field: "fix.attitude_covariance"
+            })
+        );
+        fix.attitude_covariance[1][1] = 1e-6;
+        assert_eq!(fix.validate(), Ok(()));
         fix.stamp.version = 99;
         assert_eq!(fix.validate(), Err(Invalid::Version { found: 99 }));
     }

@@ -119,12 +119,17 @@ pub struct PipelineConfig {
     pub pixel_sigma: f64,
     /// Map landmark errors, m.
     pub landmark_sigma: [f64; 3],
-    /// Factor on each bearing's angular standard deviation over what the fix's
-    /// own covariance says (the fix covariance is optimistic: inliers are
-    /// truncated at the threshold and the map's errors repeat between frames).
+    /// Factor on the bearings' angular standard deviations, own and shared,
+    /// over what the fix's own covariance says (the fix covariance is
+    /// optimistic: inliers are truncated at the threshold and the map's
+    /// errors repeat between frames).
     pub bearing_sigma_scale: f64,
     /// Most bearings of one fix given to the filter.
     pub max_bearings: usize,
+    /// The PKF takes each fix's bearings in one update, with the attitude
+    /// error they share (true); or one at a time, each with the attitude
+    /// error counted once per bearing in its own noise (false).
+    pub shared_attitude_error: bool,
     /// The PKF's elevation pseudo-measurement: `range` (default) or `paper` (eq. 6 as printed).
     pub pkf_form: String,
     /// Render threads of the source.
