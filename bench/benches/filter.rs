@@ -1,6 +1,7 @@
 //! Filter benchmark (issue: PKF and control): one correction with 1, 10 and
-//! 50 landmarks and one prediction, for the PKF (paper and range forms) and
-//! the EKF and UKF baselines. Target: a 50-landmark PKF correction under
+//! 50 landmarks and one prediction, for the PKF (paper and range forms,
+//! and the range form's joint update of a camera fix's bearings with their
+//! shared attitude error) and the EKF and UKF baselines. Target: a 50-landmark PKF correction under
 //! 50 µs. Prints a table and writes `out/bench/filter.json`.
 
 use std::hint::black_box;
@@ -10,9 +11,11 @@ use criterion::Criterion;
 use lodestar_bench::timing::{median_ns, samples, timed, write_json};
 use lodestar_filter::ekf::Ekf;
 use lodestar_filter::ukf::Ukf;
-use lodestar_filter::{Bearing, BearingFilter, BearingNoise, ElevationForm, Estimate, Pkf};
+use lodestar_filter::{
+    Bearing, BearingFilter, BearingFrame, BearingNoise, ElevationForm, Estimate, Pkf,
+};
 use lodestar_flight::MotionModel;
-use nalgebra::{Matrix6, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 use serde_json::json;
 
 fn bearings(n: usize) -> Vec<Bearing> {
@@ -75,30 +78,47 @@ fn main() {
             );
         }
     }
+    // The joint update of one fix: the bearings and the fix's attitude covariance.
+    let joint = Pkf {
+        model,
+        noise,
+        elevation: ElevationForm::Range,
+    };
+    const JOINT: &str = "pkf_range_joint";
+    for &n in &counts {
+        let frame = BearingFrame {
+            bearings: bearings(n),
+            attitude_covariance: Some(Matrix3::from_diagonal(&Vector3::new(9e-6, 9e-6, 1e-6))),
+        };
+        timed(&mut c, &samples, &format!("correct/{JOINT}/{n}"), |_| {
+            black_box(joint.correct_frame(black_box(&prior), black_box(&frame)));
+        });
+    }
     let accel = Vector3::new(0.5, -0.2, 0.1);
     timed(&mut c, &samples, "predict", |_| {
         black_box(filters[0].predict(black_box(&prior), black_box(&accel)));
     });
 
     println!(
-        "\n{:<12} {:>12} {:>12} {:>12}",
+        "\n{:<16} {:>12} {:>12} {:>12}",
         "filter", "1 landmark", "10", "50"
     );
     let mut table = serde_json::Map::new();
-    for f in &filters {
+    let names = filters.iter().map(|f| f.name()).chain([JOINT]);
+    for name in names {
         let t: Vec<f64> = counts
             .iter()
-            .map(|n| median_ns(&samples, &format!("correct/{}/{n}", f.name())))
+            .map(|n| median_ns(&samples, &format!("correct/{name}/{n}")))
             .collect();
         println!(
-            "{:<12} {:>9.2} µs {:>9.2} µs {:>9.2} µs",
-            f.name(),
+            "{:<16} {:>9.2} µs {:>9.2} µs {:>9.2} µs",
+            name,
             t[0] / 1e3,
             t[1] / 1e3,
             t[2] / 1e3
         );
         table.insert(
-            f.name().to_string(),
+            name.to_string(),
             json!({"correct_1_us": t[0] / 1e3, "correct_10_us": t[1] / 1e3, "correct_50_us": t[2] / 1e3}),
         );
     }
