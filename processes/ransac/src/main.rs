@@ -83,13 +83,8 @@ impl Stage for Ransac {
         };
         match estimate_pose(&self.camera, &pixels, &points, &options, prior.as_ref()) {
             Ok(pose_fix) => {
-                // The attitude's error as a world-frame rotation: the fix's
-                // covariance is of ω in A ← exp([ω]×) A, and d = Aᵀ ray moves
-                // by d × (Aᵀ ω).
                 let a = pose_fix.pose.rotation;
-                let attitude_world = pose_fix
-                    .covariance
-                    .map(|c| a.transpose() * c.fixed_view::<3, 3>(0, 0) * a);
+                let attitude_world = pose_fix.attitude_covariance_world();
                 let shared = config.shared_attitude_error && attitude_world.is_some();
                 let attitude_sigma = attitude_world.map_or(config.camera.attitude_sigma, |c| {
                     (c.trace() / 3.0).max(0.0).sqrt()

@@ -6,7 +6,7 @@
 //! Levenberg-Marquardt over its inliers, and finally rejects a fix that
 //! contradicts the prediction.
 
-use nalgebra::{Matrix6, Vector2, Vector3};
+use nalgebra::{Matrix3, Matrix6, Vector2, Vector3};
 
 use crate::camera::PinholeCamera;
 use crate::error::PoseError;
@@ -72,6 +72,17 @@ pub struct PoseFix {
     pub covariance: Option<Matrix6<f64>>,
     /// Squared Mahalanobis distance of the fix from the prior, when there was one.
     pub prior_mahalanobis_sq: Option<f64>,
+}
+
+impl PoseFix {
+    /// Covariance of the attitude's error as a small world-frame rotation,
+    /// rad²: the refinement perturbs `A ← exp([ω]×) A`, so a world direction
+    /// `d = Aᵀ r` of a ray `r` moves by `d × (Aᵀ ω)`; `None` when undetermined.
+    pub fn attitude_covariance_world(&self) -> Option<Matrix3<f64>> {
+        let a = self.pose.rotation;
+        self.covariance
+            .map(|c| a.transpose() * c.fixed_view::<3, 3>(0, 0) * a)
+    }
 }
 
 /// RANSAC's view of an absolute-pose problem: a subset of correspondences,
