@@ -44,6 +44,7 @@ fn world(
     World {
         manifest: WorldManifest {
             version: 1,
+            crs: String::new(),
             local_origin: [0.0, 0.0],
             dem: String::new(),
             template: String::new(),

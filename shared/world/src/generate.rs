@@ -319,6 +319,7 @@ pub fn generate_world(spec: &WorldSpec, progress: &dyn Fn(usize, usize)) -> Resu
     Ok(World {
         manifest: WorldManifest {
             version: 1,
+            crs: format!("EPSG:{}", spec.epsg),
             local_origin: spec.local_origin,
             dem: "dem.tif".into(),
             template: "template.tif".into(),

@@ -12,6 +12,7 @@
 #![deny(missing_docs)]
 
 pub mod generate;
+pub mod geo;
 mod io;
 pub mod noise;
 pub mod raster;

@@ -12,6 +12,10 @@ use crate::raster::Raster;
 pub struct WorldManifest {
     /// Format version (1).
     pub version: u32,
+    /// The world's CRS: `EPSG:NNNN` where it has an EPSG code, WKT otherwise.
+    /// Older manifests without it take the height model's CRS on load.
+    #[serde(default)]
+    pub crs: String,
     /// Easting and northing of the local frame's origin in the rasters' CRS.
     pub local_origin: [f64; 2],
     /// Height model (heights in metres), relative to this file.
@@ -122,6 +126,11 @@ impl World {
         (x0, y0, x1, y1)
     }
 
+    /// Local metres to the world's CRS and WGS 84 (GDAL OSR).
+    pub fn geo_frame(&self) -> Result<crate::geo::GeoFrame, crate::geo::GeoError> {
+        crate::geo::GeoFrame::new(&self.manifest.crs, self.manifest.local_origin)
+    }
+
     /// Lowest and highest terrain height, m.
     pub fn height_range(&self) -> (f64, f64) {
         self.dem
@@ -169,6 +178,10 @@ impl World {
                     b: p.clone(),
                 });
             }
+        }
+        let mut manifest = manifest;
+        if manifest.crs.is_empty() {
+            manifest.crs = crate::geo::crs_label(&dem.crs_wkt);
         }
         let world = Self {
             manifest,
@@ -310,6 +323,7 @@ impl World {
         Ok(Self {
             manifest: WorldManifest {
                 version: 1,
+                crs: crate::geo::crs_label(&template.crs_wkt),
                 local_origin: [template.geo.origin_e, south],
                 dem: "dem.tif".into(),
                 template: "template.tif".into(),
