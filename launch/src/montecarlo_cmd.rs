@@ -1,4 +1,4 @@
-//! `lodestar montecarlo --runs N --seed S [--dump DIR]`: DESIGN.md's contract.
+//! `lodestar montecarlo --runs N --seed S [--dump DIR]`: docs/design.md's contract.
 //!
 //! Prints one JSON object on stdout (a block per filter: bias with its 95%
 //! interval, RMSE over whole flights and inside the observation areas, ANEES

@@ -1,4 +1,4 @@
-//! `lodestar pose`: the offline contract of DESIGN.md.
+//! `lodestar pose`: the offline contract of docs/design.md.
 //!
 //! `lodestar pose --camera fx,fy,cx,cy --input FILE.csv [--threshold PX]
 //! [--confidence P] [--solver paper|fast]` prints one JSON object

@@ -1,6 +1,8 @@
 //! Helpers for tests that start lodestar's real binaries.
 #![deny(missing_docs)]
 
+pub mod flight;
+
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
@@ -40,4 +42,14 @@ pub fn lodestar_ok(args: &[&str]) -> Output {
         String::from_utf8_lossy(&out.stderr)
     );
     out
+}
+
+/// The seed of the pipeline flights under test: `LODESTAR_TEST_SEED` when set
+/// (so a flight the defaults were not tuned on can be tried with one
+/// variable), else 1, the seed whose figures the tests' comments quote.
+pub fn flight_seed() -> u64 {
+    std::env::var("LODESTAR_TEST_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1)
 }

@@ -45,5 +45,23 @@ fn transport_benchmark_writes_its_contract_and_zero_copy_is_flat() {
         uds > 4.0 * iox,
         "iceoryx2 {iox} us, socket {uds} us at 8 MiB"
     );
+    // Flat: 128 times the bytes cost the zero-copy hop no more than twice its
+    // 64 KiB time plus 100 us (measured: 124 and 142 us asleep), where one
+    // copy of 8 MiB alone takes about 2 ms here; the socket, which copies,
+    // grows at least fourfold (measured: 109 to 2120 us).
+    let small = &cases[0];
+    let p50 = |c: &serde_json::Value, k: &str| c[format!("{k}_p50_us")].as_f64().unwrap();
+    assert!(
+        p50(big, "iceoryx2") <= 2.0 * p50(small, "iceoryx2") + 100.0,
+        "iceoryx2 grew from {} us at 64 KiB to {} us at 8 MiB",
+        p50(small, "iceoryx2"),
+        p50(big, "iceoryx2")
+    );
+    assert!(
+        p50(big, "uds") >= 4.0 * p50(small, "uds"),
+        "the socket did not grow: {} us at 64 KiB, {} us at 8 MiB",
+        p50(small, "uds"),
+        p50(big, "uds")
+    );
     assert!(dir.join("transport.png").exists());
 }

@@ -1,4 +1,4 @@
-//! `lodestar montecarlo`, run as a process: DESIGN.md's JSON and dump contract.
+//! `lodestar montecarlo`, run as a process: docs/design.md's JSON and dump contract.
 
 use lodestar_tests::lodestar;
 use serde_json::Value;

@@ -2,126 +2,19 @@
 //! stage processes over iceoryx2, in lockstep so that every run of a seed is
 //! the same flight. Swaps and crashes must not change that flight at all.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
-use std::sync::Mutex;
-use std::time::{Duration, Instant};
+use std::process::{Output, Stdio};
 
 use lodestar_messages::{
     Command as CommandMsg, CorrespondenceMsg, EstimateMsg, Fix, FixStatus, FrameHeader, Matches,
-    Stamp, Tick, Truth, MAX_CORRESPONDENCES,
+    Stamp, Tick, MAX_CORRESPONDENCES,
 };
-use lodestar_stage::metrics::Metrics;
 use lodestar_stage::{Bus, Topic};
-use lodestar_tests::{binary, lodestar, lodestar_ok};
+use lodestar_tests::flight::{
+    default_scenario, estimates, num, report, run_command, run_name, scratch, succeed,
+    wait_for_tick, STAGES,
+};
+use lodestar_tests::{binary, lodestar};
 use serde_json::Value;
-
-const STAGES: [&str; 5] = ["source", "features", "ransac", "pkf", "control"];
-
-/// The default world and its ORB map, built once for all tests of this file
-/// (and kept in `target/` for the next test run).
-fn default_world() -> (PathBuf, PathBuf) {
-    static BUILT: Mutex<()> = Mutex::new(());
-    let _guard = BUILT.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = binary("lodestar")
-        .parent()
-        .and_then(Path::parent)
-        .expect("target/")
-        .join("lodestar-test-world");
-    let (world, map) = (dir.join("world"), dir.join("map.ldmap"));
-    if !world.join("world.json").exists() {
-        lodestar_ok(&[
-            "world",
-            "generate",
-            "--seed",
-            "1",
-            "--out",
-            world.to_str().unwrap(),
-        ]);
-    }
-    if !map.exists() {
-        lodestar_ok(&[
-            "map",
-            "build",
-            "--world",
-            world.to_str().unwrap(),
-            "--out",
-            map.to_str().unwrap(),
-            "--detector",
-            "orb",
-        ]);
-    }
-    (world, map)
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("lodestar-pipeline-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-/// The default scenario over the shared test world.
-fn default_scenario(dir: &Path) -> PathBuf {
-    let (world, map) = default_world();
-    let path = dir.join("scenario.toml");
-    std::fs::write(
-        &path,
-        format!(
-            "name = \"default\"\nworld = \"{}\"\nmap = \"{}\"\n",
-            world.display(),
-            map.display()
-        ),
-    )
-    .unwrap();
-    path
-}
-
-/// A unique run name, so that parallel tests never share services.
-fn run_name(test: &str) -> String {
-    format!("t{}-{test}", std::process::id())
-}
-
-fn run_command(scenario: &Path, out: &Path, run: &str, seconds: f64, extra: &[&str]) -> Command {
-    let mut cmd = Command::new(binary("lodestar"));
-    cmd.args(["run", "--mode", "lockstep", "--seed", "1", "--duration"])
-        .arg(seconds.to_string())
-        .arg("--scenario")
-        .arg(scenario)
-        .arg("--out")
-        .arg(out)
-        .arg("--run")
-        .arg(run)
-        .args(extra);
-    cmd
-}
-
-fn succeed(out: Output, what: &str) -> String {
-    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(out.status.success(), "{what} failed:\n{stderr}");
-    stderr
-}
-
-fn report(out: &Path) -> Value {
-    let text = std::fs::read_to_string(out.join("report.json")).expect("report.json");
-    serde_json::from_str(&text).expect("report.json is JSON")
-}
-
-/// Per tick, the estimate's columns of `trace.csv` as written (bit-exact text).
-fn estimates(out: &Path) -> Vec<String> {
-    let text = std::fs::read_to_string(out.join("trace.csv")).expect("trace.csv");
-    text.lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            format!("{},{}", f[0], f[10..19].join(","))
-        })
-        .collect()
-}
-
-fn num(v: &Value) -> f64 {
-    v.as_f64().unwrap_or_else(|| panic!("{v} is not a number"))
-}
 
 #[test]
 fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
@@ -309,31 +202,6 @@ fn inject_malformed(run: &str) -> Box<dyn std::any::Any> {
     Box::new((bus, frames, ticks, matches, fixes, estimates, commands))
 }
 
-/// Waits until the run's truth reaches `tick`.
-fn wait_for_tick(run: &str, tick: u64, child: &mut std::process::Child) {
-    let bus = Bus::new(run, "watcher", 9998).expect("bus");
-    let truth = bus.input::<Truth>(Topic::Truth, 512).unwrap();
-    let mut metrics = Metrics::new("watcher", 0, 1);
-    let start = Instant::now();
-    loop {
-        if truth
-            .drain(&mut metrics)
-            .iter()
-            .any(|t| t.stamp.tick >= tick)
-        {
-            return;
-        }
-        if let Some(status) = child.try_wait().unwrap() {
-            panic!("the run ended ({status}) before tick {tick}");
-        }
-        assert!(
-            start.elapsed() < Duration::from_secs(600),
-            "tick {tick} never came"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
 #[test]
 fn malformed_messages_are_rejected_and_counted_while_stats_and_swap_work() {
     let dir = scratch("malformed");
@@ -395,44 +263,6 @@ fn malformed_messages_are_rejected_and_counted_while_stats_and_swap_work() {
     assert_eq!(swaps[0]["binary"], successor.to_str().unwrap());
     assert_eq!(swaps[0]["cause"], "lodestar swap");
     assert_eq!(swaps[0]["lost_frames"], 0);
-}
-
-#[test]
-fn a_run_after_a_crashed_run_starts_cleanly() {
-    use std::os::unix::process::CommandExt;
-    let dir = scratch("stale");
-    let scenario = default_scenario(&dir);
-    let run = run_name("stale");
-    // The whole pipeline, launcher and stages, killed at once: its shared
-    // memory and node records stay behind.
-    let mut child = run_command(&scenario, &dir.join("first"), &run, 60.0, &[])
-        .process_group(0)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    wait_for_tick(&run, 10, &mut child);
-    // SAFETY: kill(2) on the process group we created.
-    unsafe { libc::kill(-(child.id() as i32), libc::SIGKILL) };
-    let _ = child.wait();
-    // What the crash left (another test's launcher may already have cleaned it up).
-    let left = Bus::dead_nodes_of_run(&run).unwrap();
-    eprintln!("left behind by the crash: {left:?}");
-    let out = dir.join("second");
-    succeed(
-        run_command(&scenario, &out, &run, 3.0, &[])
-            .output()
-            .unwrap(),
-        "the run after the crash",
-    );
-    assert_eq!(
-        Bus::dead_nodes_of_run(&run).unwrap(),
-        Vec::<String>::new(),
-        "stale nodes remain"
-    );
-    let r = report(&out);
-    assert_eq!(r["frames"], 31, "{r}");
-    assert_eq!(r["lost_frames"], 0);
 }
 
 #[test]

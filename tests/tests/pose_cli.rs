@@ -1,4 +1,4 @@
-//! `lodestar pose`, run as a process: DESIGN.md's contract and its errors.
+//! `lodestar pose`, run as a process: docs/design.md's contract and its errors.
 
 use std::io::Write;
 use std::path::PathBuf;

@@ -155,10 +155,17 @@ pub fn run(args: &DeadlineArgs) -> Result<()> {
             "e2e_p99_within_two_periods": f(e, "p99_us") <= 2.0 * period_us,
             "latency_bounded": report["latency_bounded"],
             "frames": report["frames"],
+            // "0 misses" means the commands came in time; these say whether
+            // the fixes did: fixes applied after their tick's estimate went
+            // out, and estimates published on the prediction alone because
+            // the fix was late.
+            "pkf_late_fixes": report["timeliness"]["late_fixes"],
+            "pkf_fix_timeouts": report["timeliness"]["fix_timeouts"],
+            "fixes": report["accuracy"]["fixes"],
             "stages": per_stage,
         });
         println!(
-            "{:<16} {:>5} Hz cores {:<5} hog {:<5} misses {:>4} dropped {:>4} e2e p50 {:>6.1} ms p99 {:>6.1} ms max {:>6.1} ms bounded {}",
+            "{:<16} {:>5} Hz cores {:<5} hog {:<5} misses {:>4} dropped {:>4} e2e p50 {:>6.1} ms p99 {:>6.1} ms max {:>6.1} ms bounded {} late fixes {} fix timeouts {}",
             case.name,
             case.rate_hz,
             format!("{:?}", case.cores),
@@ -168,7 +175,9 @@ pub fn run(args: &DeadlineArgs) -> Result<()> {
             f(e, "p50_us") / 1e3,
             f(e, "p99_us") / 1e3,
             f(e, "max_us") / 1e3,
-            result["latency_bounded"]
+            result["latency_bounded"],
+            result["pkf_late_fixes"],
+            result["pkf_fix_timeouts"]
         );
         if let Some(m) = merge(&dir.join("stages"))?.get("control") {
             curves.push((case.name, m.since_capture.clone()));

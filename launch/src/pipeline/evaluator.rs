@@ -139,7 +139,9 @@ impl Trace {
         let mut out = String::from(
             "tick,x,y,z,vx,vy,vz,ref_x,ref_y,ref_z,est_x,est_y,est_z,est_vx,est_vy,est_vz,pxx,pyy,pzz,fix_status,fix_x,fix_y,fix_z,fix_sx,fix_sy,fix_sz,matches,inliers\n",
         );
-        let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.4}"));
+        // Shortest text that reads back to the same f64: the trace is exact,
+        // so two flights compare bit for bit.
+        let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v}"));
         for (k, r) in &self.ticks {
             let t = r.truth;
             let e = r.estimate;

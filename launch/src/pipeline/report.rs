@@ -1,5 +1,5 @@
 //! The run's report: the stages' histogram files merged into `report.json`
-//! (DESIGN.md's contract, extended), the per-stage table, and the PNG plots.
+//! (docs/design.md's contract, extended), the per-stage table, and the PNG plots.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -182,6 +182,26 @@ pub fn build(
             .collect()
     };
     let ticks_flown = trace.ticks.values().filter(|r| r.truth.is_some()).count() as u64;
+    // What realtime did to keep the tick: fixes the PKF applied after the
+    // tick's estimate had gone out without them (a cumulative count each
+    // instance inherits, so the largest is the run's), estimates published on
+    // the prediction alone (for any reason, and because the fix was late:
+    // `fix_timeouts`), and ticks the source flew without a frame to
+    // catch up after an outage (per instance, so summed).
+    let figure = |stage: &str, key: &str| -> Vec<u64> {
+        merged.get(stage).map_or(Vec::new(), |m| {
+            m.records
+                .iter()
+                .filter_map(|r| r.extra.get(key).and_then(Value::as_u64))
+                .collect()
+        })
+    };
+    let timeliness = json!({
+        "late_fixes": figure("pkf", "late_fixes").into_iter().max().unwrap_or(0),
+        "published_without_fix": figure("pkf", "published_without_fix").iter().sum::<u64>(),
+        "fix_timeouts": figure("pkf", "fix_timeouts").iter().sum::<u64>(),
+        "caught_up_ticks": figure("source", "caught_up_ticks").iter().sum::<u64>(),
+    });
     Ok(json!({
         "scenario": config.scenario,
         "mode": config.mode.name(),
@@ -196,6 +216,7 @@ pub fn build(
         "restarts": event_json("restart"),
         "lost_frames": lost,
         "latency_bounded": trace.latency_bounded(),
+        "timeliness": timeliness,
         "ticks": ticks_flown,
         "fix_status": by_status,
         "wall_s": finite(wall_s),

@@ -1,6 +1,6 @@
 //! `lodestar run`: the whole pipeline as five processes, watched, swapped and
 //! restarted by this launcher, which also evaluates the flight and writes
-//! `DIR/report.json` (DESIGN.md's contract) and the plots.
+//! `DIR/report.json` (docs/design.md's contract) and the plots.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
@@ -37,8 +37,9 @@ pub struct RunArgs {
     /// Seconds of flight; default: the whole route.
     #[arg(long)]
     pub duration: Option<f64>,
-    /// CPUs to pin the stage processes to, e.g. 0,1.
-    #[arg(long, value_delimiter = ',', default_value = "0,1")]
+    /// CPUs to pin the stage processes to, e.g. 0,1; default: every CPU this
+    /// process may use (its affinity mask).
+    #[arg(long, value_delimiter = ',')]
     pub cores: Vec<usize>,
     /// Seed of wind, camera jitter, initial error and RANSAC.
     #[arg(long, default_value_t = 1)]
@@ -130,8 +131,12 @@ struct Ports {
 
 /// Runs the command.
 pub fn run(args: &RunArgs) -> Result<()> {
-    let config = prepare(args)?;
-    let summary = launch(args, &config)?;
+    let mut args = args.clone();
+    if args.cores.is_empty() {
+        args.cores = supervisor::available_cores();
+    }
+    let config = prepare(&args)?;
+    let summary = launch(&args, &config)?;
     println!("{summary}");
     Ok(())
 }
@@ -159,9 +164,6 @@ fn prepare(args: &RunArgs) -> Result<PipelineConfig> {
         config.ticks = config.ticks.min((d / config.dt).round() as u64 + 1);
     }
     let available = supervisor::available_cores();
-    if args.cores.is_empty() {
-        bail!("--cores: give at least one CPU");
-    }
     if let Some(c) = args.cores.iter().find(|c| !available.contains(c)) {
         bail!("--cores: CPU {c} is not available here (available: {available:?})");
     }

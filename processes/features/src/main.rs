@@ -33,7 +33,8 @@ struct Features {
     prior: Guide,
     sequence: FrameSequence,
     unguided: u64,
-    scales: Vec<f64>,
+    /// Sum and count of the detection scales, for their mean.
+    scales: (f64, u64),
 }
 
 impl Features {
@@ -73,7 +74,7 @@ impl Features {
             prior: Guide::new(h.config()),
             sequence: FrameSequence::new(config.frame_every),
             unguided: 0,
-            scales: Vec::new(),
+            scales: (0.0, 0),
         })
     }
 }
@@ -110,7 +111,7 @@ impl Stage for Features {
             }
             _ => 1.0,
         };
-        self.scales.push(scale);
+        self.scales = (self.scales.0 + scale, self.scales.1 + 1);
         let found = self
             .detector
             .detect_scaled(frame.payload(), size.0, size.1, scale)
@@ -181,7 +182,7 @@ impl Stage for Features {
     }
 
     fn extra(&self) -> serde_json::Value {
-        let mean_scale = self.scales.iter().sum::<f64>() / self.scales.len().max(1) as f64;
+        let mean_scale = self.scales.0 / self.scales.1.max(1) as f64;
         serde_json::json!({"unguided_frames": self.unguided, "mean_detection_scale": mean_scale})
     }
 }

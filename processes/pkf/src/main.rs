@@ -50,6 +50,8 @@ struct PkfStage {
     late_fixes: u64,
     too_old: u64,
     published_without_fix: u64,
+    /// Realtime: estimates published on the prediction alone because the tick's fix was late.
+    fix_timeouts: u64,
     bearings_accepted: u64,
     bearings_rejected: u64,
 }
@@ -104,6 +106,7 @@ impl PkfStage {
             late_fixes: 0,
             too_old: 0,
             published_without_fix: 0,
+            fix_timeouts: 0,
             bearings_accepted: 0,
             bearings_rejected: 0,
         })
@@ -263,6 +266,7 @@ impl Stage for PkfStage {
             if let Some(w) = self.waiting {
                 if now_ns() >= w.capture_ns + self.fix_wait_ns {
                     self.waiting = None;
+                    self.fix_timeouts += 1;
                     self.publish(ctx, w.tick, w.capture_ns, w.since_ns, false)?;
                 }
             }
@@ -341,6 +345,7 @@ impl Stage for PkfStage {
             "late_fixes": self.late_fixes,
             "fixes_too_old": self.too_old,
             "published_without_fix": self.published_without_fix,
+            "fix_timeouts": self.fix_timeouts,
             "bearings_accepted": self.bearings_accepted,
             "bearings_rejected": self.bearings_rejected,
         })

@@ -49,6 +49,8 @@ struct Source {
     answer: Option<Vector3<f64>>,
     misses: u64,
     resends: u64,
+    /// Realtime ticks flown without a frame to catch up after an outage.
+    caught_up: u64,
     sent_at_ns: u64,
     started: bool,
     frames: FrameOutput,
@@ -97,6 +99,7 @@ impl Source {
             answer: None,
             misses: 0,
             resends: 0,
+            caught_up: 0,
             sent_at_ns: 0,
             started: false,
             frames: bus.frame_output((c.width * c.height) as usize)?,
@@ -232,6 +235,7 @@ impl Stage for Source {
                     && self.tick + 2 < self.ticks
                 {
                     self.advance(ctx, false)?;
+                    self.caught_up += 1;
                 }
                 let due = self.origin_ns + (self.tick + 1) * self.tick_ns;
                 if now >= due {
@@ -314,6 +318,7 @@ impl Stage for Source {
         serde_json::json!({
             "command_deadline_misses": self.misses,
             "lockstep_resends": self.resends,
+            "caught_up_ticks": self.caught_up,
             "tick": self.tick,
         })
     }

@@ -122,7 +122,7 @@ pub trait BearingFilter {
 }
 
 /// Corrects with each bearing in turn through `step`, collecting rejections:
-/// the sequential processing of a frame's landmark pairs (DESIGN.md).
+/// the sequential processing of a frame's landmark pairs (docs/design.md).
 pub(crate) fn correct_sequentially(
     estimate: &Estimate,
     bearings: &[Bearing],

@@ -3,7 +3,7 @@
 use nalgebra::{Matrix3, Vector3};
 
 /// One bearing: the landmark's map position and the measured azimuth and
-/// elevation from the camera to it (DESIGN.md: `phi = atan2(d_y, d_x)`,
+/// elevation from the camera to it (docs/design.md: `phi = atan2(d_y, d_x)`,
 /// `lambda = atan2(d_z, hypot(d_x, d_y))`).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Bearing {

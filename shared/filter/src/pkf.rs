@@ -13,7 +13,7 @@
 //! with `n_phi = -ε_y cos(phi) + ε_x sin(phi) + ε_phi (X_i + ε_x - X) cos(phi)`
 //! and `n_lambda = -ε_z sin(phi) cos(lambda) + ε_y sin(lambda)
 //! + ε_lambda (Y_i + ε_y - Y) cos(lambda)`. The noise variance depends on the
-//! unknown `X`; following DESIGN.md, `E[(X_i - X)²] = (X_i - X~)² + P~xx`
+//! unknown `X`; following docs/design.md, `E[(X_i - X)²] = (X_i - X~)² + P~xx`
 //! with the predicted state (eq. 19). The cross-covariances of eq. 13-18 are
 //! `P~ Hᵀ`, the innovation covariance of eq. 19 is `H P~ Hᵀ + R`, and the
 //! correction is eq. 20-21 (Joseph form). Eq. 19 as printed omits one term of

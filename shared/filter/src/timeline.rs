@@ -1,4 +1,4 @@
-//! Late fixes applied at their capture time (DESIGN.md's timing model).
+//! Late fixes applied at their capture time (docs/design.md's timing model).
 //!
 //! A fix arrives tens of milliseconds after its frame was captured, when the
 //! filter may already have predicted past it. The timeline keeps, for the last

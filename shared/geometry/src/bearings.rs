@@ -1,4 +1,4 @@
-//! Bearings from a pose fix, for the filter (DESIGN.md: `d = Aᵀ K⁻¹ [c; 1]`,
+//! Bearings from a pose fix, for the filter (docs/design.md: `d = Aᵀ K⁻¹ [c; 1]`,
 //! azimuth and elevation of `d`), each with the standard deviations of its two
 //! tangents (paper eq. 3, Remark 1) propagated from the fix's errors.
 //!

@@ -1,4 +1,4 @@
-//! The pinhole camera of the paper's section 2 and DESIGN.md's conventions.
+//! The pinhole camera of the paper's section 2 and docs/design.md's conventions.
 //!
 //! A world point `r` maps to the camera frame as `r' = A (r - b)` and to the
 //! pixel `c = (K r')_xy / (K r')_z`. The bearing of a pixel in the world frame
@@ -95,7 +95,7 @@ impl PinholeCamera {
     }
 }
 
-/// Azimuth and elevation of a world-frame direction, radians (DESIGN.md).
+/// Azimuth and elevation of a world-frame direction, radians (docs/design.md).
 ///
 /// `phi = atan2(d_y, d_x)`, `lambda = atan2(d_z, hypot(d_x, d_y))`.
 pub fn azimuth_elevation(d: &Vector3<f64>) -> (f64, f64) {

@@ -5,7 +5,7 @@
 //! last attitude, `X~ = X~(t_{k+1})` the predicted position, `P~` its
 //! covariance and `P_rr` the landmark position covariance. The paper's test
 //! `||r'_i - A_k (r_i - X~)|| >= 2 Sp[...]` mixes a norm with a trace; what it
-//! means (DESIGN.md) is a 95% chi-square test on the Mahalanobis distance.
+//! means (docs/design.md) is a 95% chi-square test on the Mahalanobis distance.
 //!
 //! We observe a pixel, not `r'_i`, so the test is applied where the data
 //! live: the Gaussian is pushed through the projection (first order,

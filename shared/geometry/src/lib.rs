@@ -5,7 +5,7 @@
 //! `r' = A (r - b)` from feature points matched to 3D landmarks. This crate is
 //! that estimator, written so each part can be tested alone:
 //!
-//! - [`camera`] and [`pose`]: the conventions of DESIGN.md.
+//! - [`camera`] and [`pose`]: the conventions of docs/design.md.
 //! - [`p3p_karpenko`] (the paper's bisection method) and [`p3p_lambda_twist`]
 //!   (closed form), behind one calling shape in [`p3p`].
 //! - [`ransac`]: RANSAC generic over an [`ransac::Estimator`], tested with an

@@ -69,9 +69,16 @@ fn rendered_frames_give_fixes_at_the_nominal_altitude() {
         let tilt = Rotation3::new(normal3(&mut rng) * 2f64.to_radians()).into_inner();
         let truth = CameraPose::new(tilt * nadir.rotation, nadir.centre);
         renderer.render(&truth, &mut frame).unwrap();
-        // The filter's prediction: 20 m off per axis, attitude known to 3 degrees.
+        // The filter's prediction: 20 m off per axis, and an attitude that is
+        // itself off by the 2 degrees per axis of the camera's jitter (what
+        // the stage has: the commanded attitude, not the true one), with a
+        // stated uncertainty of 3 degrees.
+        let attitude_error = Rotation3::new(normal3(&mut rng) * 2f64.to_radians()).into_inner();
         let prior = PosePrior {
-            pose: CameraPose::new(truth.rotation, truth.centre + normal3(&mut rng) * 20.0),
+            pose: CameraPose::new(
+                attitude_error * truth.rotation,
+                truth.centre + normal3(&mut rng) * 20.0,
+            ),
             centre_covariance: Matrix3::identity() * 400.0,
             landmark_covariance: Matrix3::identity() * 4.0,
             attitude_sigma: 3f64.to_radians(),

@@ -34,7 +34,7 @@ fn a_pass_across_the_sentinel2_area() {
     let (ref_path, tgt_path) = (dir.join("ref_20160608.tif"), dir.join("tgt_20160529.tif"));
     if !ref_path.exists() || !tgt_path.exists() {
         println!(
-            "SKIPPED: Sentinel-2 data not found in {} (see DESIGN.md, Data)",
+            "SKIPPED: Sentinel-2 data not found in {} (see docs/design.md, Data)",
             dir.display()
         );
         return;

@@ -1,4 +1,4 @@
-//! The messages that cross between lodestar's stage processes (DESIGN.md's loop).
+//! The messages that cross between lodestar's stage processes (docs/design.md's loop).
 //!
 //! Every type is `#[repr(C)]`, holds only plain numbers and fixed arrays, and
 //! derives iceoryx2's `ZeroCopySend`, so a sample lives in shared memory and is
@@ -25,7 +25,7 @@ pub const HANDOVER_STATE_LEN: usize = 48;
 /// Length of a stage name in [`StageStats`].
 pub const NAME_LEN: usize = 16;
 
-/// The header every message starts with (DESIGN.md: "every message carries the
+/// The header every message starts with (docs/design.md: "every message carries the
 /// capture time of the frame it derives from and a tick number").
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
@@ -321,7 +321,7 @@ impl FixStatus {
     }
 }
 
-/// One bearing for the filter (DESIGN.md: `d = Aᵀ K⁻¹ [c; 1]`), with the
+/// One bearing for the filter (docs/design.md: `d = Aᵀ K⁻¹ [c; 1]`), with the
 /// standard deviations of its two tangents propagated from the pixel and
 /// attitude errors.
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]

@@ -1,4 +1,4 @@
-//! Bearing-only Monte Carlo flights (DESIGN.md's `lodestar montecarlo`).
+//! Bearing-only Monte Carlo flights (docs/design.md's `lodestar montecarlo`).
 //!
 //! Each run flies the true UAV (eq. 2 with the perturbation `W`) along a
 //! reference through observation areas separated by gaps; inside an area the

@@ -39,7 +39,7 @@ pub struct MonteCarloOptions {
     pub dump: Option<PathBuf>,
 }
 
-/// The statistics of one filter over all runs (DESIGN.md's contract).
+/// The statistics of one filter over all runs (docs/design.md's contract).
 #[derive(Clone, Debug)]
 pub struct FilterStats {
     /// Mean position error at the ends of the observation periods, m.

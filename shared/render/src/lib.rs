@@ -102,9 +102,14 @@ pub struct FrameRenderer<'w> {
     top: f64,
     bottom: f64,
     threads: usize,
+    /// The render threads, started once (`with_threads`), reused by every frame.
+    pool: Option<rayon::ThreadPool>,
     /// Height-model post coordinates to camera-raster pixel-centre coordinates: scale, offset u, offset v.
     post_to_camera: (f64, f64, f64),
 }
+
+/// Most render threads a renderer uses (more buy nothing on a 640x480 frame).
+pub const MAX_RENDER_THREADS: usize = 16;
 
 /// Image rows per tile (a tile is `LANES` pixels wide).
 const TILE_ROWS: usize = 8;
@@ -287,6 +292,7 @@ impl<'w> FrameRenderer<'w> {
             top: top + 1.0,
             bottom,
             threads: 1,
+            pool: None,
             post_to_camera: {
                 let (d, c) = (&dem.geo, &world.camera.geo);
                 let k = d.pixel / c.pixel;
@@ -311,8 +317,22 @@ impl<'w> FrameRenderer<'w> {
     }
 
     /// Renders with `threads` threads (rows split between them); 1 by default.
+    /// The threads are started here and live as long as the renderer. Should
+    /// the OS refuse them, frames are rendered on the caller's thread.
     pub fn with_threads(mut self, threads: usize) -> Self {
-        self.threads = threads.max(1);
+        self.threads = threads.clamp(1, MAX_RENDER_THREADS);
+        self.pool = (self.threads > 1)
+            .then(|| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(self.threads)
+                    .thread_name(|i| format!("render-{i}"))
+                    .build()
+                    .ok()
+            })
+            .flatten();
+        if self.pool.is_none() {
+            self.threads = 1;
+        }
         self
     }
 
@@ -444,29 +464,31 @@ impl<'w> FrameRenderer<'w> {
     /// shared-memory sample here.
     pub fn render(&self, pose: &CameraPose, out: &mut [u8]) -> Result<RenderStats, RenderError> {
         self.check_buffer(out)?;
-        if self.threads == 1 {
+        let Some(pool) = self.pool.as_ref() else {
             return Ok(self.render_rows(pose, 0, out));
-        }
+        };
         // Whole tiles per thread, so a frame does not depend on the thread count.
         let rows_per = self
             .height
             .div_ceil(self.threads)
             .next_multiple_of(TILE_ROWS);
-        let mut total = RenderStats::default();
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = out
+        let mut parts = [RenderStats::default(); MAX_RENDER_THREADS];
+        pool.scope(|scope| {
+            for ((k, part), stats) in out
                 .chunks_mut(rows_per * self.width)
                 .enumerate()
-                .map(|(k, part)| scope.spawn(move || self.render_rows(pose, k * rows_per, part)))
-                .collect();
-            for h in handles {
-                let s = h.join().expect("render thread");
-                total.hits += s.hits;
-                total.misses += s.misses;
-                total.steps += s.steps;
-                total.scalar += s.scalar;
+                .zip(parts.iter_mut())
+            {
+                scope.spawn(move |_| *stats = self.render_rows(pose, k * rows_per, part));
             }
         });
+        let mut total = RenderStats::default();
+        for s in &parts {
+            total.hits += s.hits;
+            total.misses += s.misses;
+            total.steps += s.steps;
+            total.scalar += s.scalar;
+        }
         Ok(total)
     }
 

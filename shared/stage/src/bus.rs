@@ -210,14 +210,17 @@ impl Bus {
 
     /// A publisher on `topic`.
     pub fn output<T: Message>(&self, topic: Topic) -> Result<Output<T>> {
-        let publisher = self
-            .service::<T>(&topic)?
+        let service = self.service::<T>(&topic)?;
+        let publisher = service
             .publisher_builder()
             .max_loaned_samples(2)
             .create()
             .map_err(|e| anyhow!("cannot publish on {}: {e:?}", topic.path()))?;
         Ok(Output {
             notifier: self.notifier(&topic)?,
+            subscribers: SubscriberCount::new(move || {
+                service.dynamic_config().number_of_subscribers()
+            }),
             publisher,
             instance: self.instance,
             topic,
@@ -255,8 +258,8 @@ impl Bus {
 
     /// The frame publisher, for frames of `pixels` bytes.
     pub fn frame_output(&self, pixels: usize) -> Result<FrameOutput> {
-        let publisher = self
-            .frame_service()?
+        let service = self.frame_service()?;
+        let publisher = service
             .publisher_builder()
             .initial_max_slice_len(pixels)
             .max_loaned_samples(2)
@@ -264,6 +267,9 @@ impl Bus {
             .map_err(|e| anyhow!("cannot publish frames: {e:?}"))?;
         Ok(FrameOutput {
             publisher,
+            subscribers: SubscriberCount::new(move || {
+                service.dynamic_config().number_of_subscribers()
+            }),
             notifier: self.notifier(&Topic::Frames)?,
             instance: self.instance,
         })
@@ -286,10 +292,35 @@ type PortFactoryPubSub<T, H> =
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, H>;
 type PortFactoryFrames = PortFactoryPubSub<[u8], FrameHeader>;
 
+/// How many subscribers a service has, to tell when one has attached.
+struct SubscriberCount {
+    count: Box<dyn Fn() -> usize>,
+    seen: std::cell::Cell<usize>,
+}
+
+impl SubscriberCount {
+    fn new(count: impl Fn() -> usize + 'static) -> Self {
+        let seen = count();
+        Self {
+            count: Box::new(count),
+            seen: std::cell::Cell::new(seen),
+        }
+    }
+
+    /// True when there are more subscribers than at the last call.
+    fn grew(&self) -> bool {
+        let now = (self.count)();
+        let grew = now > self.seen.get();
+        self.seen.set(now);
+        grew
+    }
+}
+
 /// A publisher with its notifier.
 pub struct Output<T: Message> {
     publisher: Publisher<Svc, T, ()>,
     notifier: Notifier<Svc>,
+    subscribers: SubscriberCount,
     instance: u32,
     topic: Topic,
 }
@@ -334,10 +365,13 @@ impl<T: Message> Output<T> {
     }
 
     /// Connects subscribers that attached since the last send and delivers
-    /// them the history.
+    /// them the history, waking them only when one has attached (a successor
+    /// in standby): the others are not woken for nothing.
     pub fn refresh(&self) {
         let _ = self.publisher.update_connections();
-        let _ = self.notifier.notify();
+        if self.subscribers.grew() {
+            let _ = self.notifier.notify();
+        }
     }
 }
 
@@ -400,6 +434,7 @@ impl<T: Message> Input<T> {
 pub struct FrameOutput {
     publisher: Publisher<Svc, [u8], FrameHeader>,
     notifier: Notifier<Svc>,
+    subscribers: SubscriberCount,
     instance: u32,
 }
 
@@ -437,7 +472,9 @@ impl FrameOutput {
     /// See [`Output::refresh`].
     pub fn refresh(&self) {
         let _ = self.publisher.update_connections();
-        let _ = self.notifier.notify();
+        if self.subscribers.grew() {
+            let _ = self.notifier.notify();
+        }
     }
 }
 

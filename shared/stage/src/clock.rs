@@ -1,5 +1,5 @@
 //! The clock every stamp is taken from: CLOCK_MONOTONIC, shared by all
-//! processes of the machine (DESIGN.md: latency from stamps, not arrival).
+//! processes of the machine (docs/design.md: latency from stamps, not arrival).
 
 /// Monotonic time, ns.
 pub fn now_ns() -> u64 {

@@ -24,12 +24,13 @@ use clap::Args;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
+use iceoryx2_bb_posix::signal::SignalHandler;
 use lodestar_messages::{Handover, Role, StageRequest, StageStats, Stamp, HANDOVER_STATE_LEN};
 
 use crate::bus::{Bus, Input, Output, Svc, Topic};
 use crate::clock::now_ns;
 use crate::config::PipelineConfig;
-use crate::metrics::Metrics;
+use crate::metrics::{Metrics, RecordWriter};
 
 /// Housekeeping period: history for late subscribers, request checks.
 const HOUSEKEEPING_NS: u64 = 100_000_000;
@@ -180,6 +181,7 @@ impl Harness {
             );
         }
         let dir = config.stages_dir();
+        let writer = RecordWriter::new(dir.clone());
         let mut housekeeping_at = now_ns();
         let mut report_at = now_ns();
         let mut role = if standby { Role::Standby } else { Role::Active };
@@ -202,10 +204,15 @@ impl Harness {
                 for l in &listeners {
                     let _ = l.try_wait(|_| {});
                 }
-                if matches!(
-                    run,
-                    WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
-                ) {
+                // The WaitSet reports any signal that interrupted its wait
+                // (SIGCONT after a SIGSTOP, SIGCHLD, ...) as `Interrupt`:
+                // leave only for SIGINT or SIGTERM, which iceoryx2 records.
+                let leave = match run {
+                    WaitSetRunResult::TerminationRequest => true,
+                    WaitSetRunResult::Interrupt => SignalHandler::termination_requested(),
+                    _ => false,
+                };
+                if leave {
                     break Ok(());
                 }
             }
@@ -274,12 +281,11 @@ impl Harness {
             if now >= report_at {
                 report_at = now + REPORT_NS;
                 let _ = stats.send(metrics.snapshot(role));
-                if let Err(e) = metrics.record(stage.extra()).write(&dir) {
-                    metrics.note_error(&format!("{e:#}"));
-                }
+                writer.offer(&metrics, stage.extra());
             }
         };
         drop(guards);
+        drop(writer); // its last periodic record, before the final one
         metrics.record(stage.extra()).write(&dir)?;
         let _ = stats.send(metrics.snapshot(Role::Leaving));
         outcome

@@ -1,4 +1,4 @@
-//! The harness every lodestar stage process runs in (DESIGN.md's "What each
+//! The harness every lodestar stage process runs in (docs/design.md's "What each
 //! stage reports"): the iceoryx2 node and services of a pipeline run, an
 //! event-driven loop on a WaitSet (no busy polling), hdrhistogram latency
 //! recording, periodic stats, make-before-break hand-over between two

@@ -1,4 +1,4 @@
-//! What each stage records (DESIGN.md): service time, input age and age since
+//! What each stage records (docs/design.md): service time, input age and age since
 //! capture in hdrhistograms; deadline misses, dropped and rejected inputs.
 
 use std::collections::BTreeMap;
@@ -20,6 +20,7 @@ fn histogram() -> Histogram<u64> {
 }
 
 /// A stage process's latency recording and counters.
+#[derive(Clone)]
 pub struct Metrics {
     stage: String,
     instance: u32,
@@ -193,7 +194,59 @@ fn encode(h: &Histogram<u64>) -> String {
     V2Serializer::new()
         .serialize(h, &mut bytes)
         .expect("serialising into memory cannot fail");
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
+    const HEX: &[u8; 16] = b"0123456789abcdef";
+    let mut text = String::with_capacity(2 * bytes.len());
+    for b in bytes {
+        text.push(HEX[(b >> 4) as usize] as char);
+        text.push(HEX[(b & 15) as usize] as char);
+    }
+    text
+}
+
+/// Writes a stage's periodic records on a thread of its own, so the event
+/// loop spends only a copy of its counters on them (no serialising, no file
+/// system): the loop offers a copy, and one that comes while the previous
+/// is still being written is skipped (the next one carries it).
+pub struct RecordWriter {
+    slot: Option<std::sync::mpsc::SyncSender<(Metrics, serde_json::Value)>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl RecordWriter {
+    /// A writer into `dir`; errors go to stderr with the stage's name.
+    pub fn new(dir: std::path::PathBuf) -> Self {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<(Metrics, serde_json::Value)>(1);
+        let thread = std::thread::Builder::new()
+            .name("record-writer".into())
+            .spawn(move || {
+                for (metrics, extra) in rx {
+                    if let Err(e) = metrics.record(extra).write(&dir) {
+                        eprintln!("{}: periodic record: {e:#}", metrics.stage);
+                    }
+                }
+            })
+            .expect("a thread for the stage's records");
+        Self {
+            slot: Some(tx),
+            thread: Some(thread),
+        }
+    }
+
+    /// Offers a copy of the recording; skipped while the last is being written.
+    pub fn offer(&self, metrics: &Metrics, extra: serde_json::Value) {
+        if let Some(tx) = &self.slot {
+            let _ = tx.try_send((metrics.clone(), extra));
+        }
+    }
+}
+
+impl Drop for RecordWriter {
+    fn drop(&mut self) {
+        self.slot = None; // ends the thread's loop once it has written what it holds
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
 }
 
 /// Decodes a histogram written by [`StageRecord`].

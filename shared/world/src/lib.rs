@@ -2,7 +2,7 @@
 //!
 //! The template orthophoto is what the map database is built from; the
 //! camera-side orthophoto is what the on-board camera sees, because a map and
-//! a camera never see the ground the same way (DESIGN.md, Data). All three
+//! a camera never see the ground the same way (docs/design.md, Data). All three
 //! rasters share one north-up grid and one projected CRS; the local world
 //! frame (x east, y north, metres) is the CRS shifted by a local origin
 //! stored beside the rasters in `world.json`.

@@ -1,0 +1,161 @@
+//! Flights of the real pipeline for the tests: the shared test world, a
+//! scenario over it, `lodestar run` command lines, and readers of what a run
+//! writes (`report.json`, `trace.csv`) and publishes (its truth).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use lodestar_messages::Truth;
+use lodestar_stage::metrics::Metrics;
+use lodestar_stage::{Bus, Topic};
+use serde_json::Value;
+
+/// The five stages, in pipeline order.
+pub const STAGES: [&str; 5] = ["source", "features", "ransac", "pkf", "control"];
+
+/// The default world and its ORB map, built once (and kept in `target/` for
+/// the next test run; test binaries run one after another, tests of one
+/// binary wait here for each other).
+pub fn default_world() -> (PathBuf, PathBuf) {
+    static BUILT: Mutex<()> = Mutex::new(());
+    let _guard = BUILT.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = crate::binary("lodestar")
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/")
+        .join("lodestar-test-world");
+    let (world, map) = (dir.join("world"), dir.join("map.ldmap"));
+    if !world.join("world.json").exists() {
+        crate::lodestar_ok(&[
+            "world",
+            "generate",
+            "--seed",
+            "1",
+            "--out",
+            world.to_str().unwrap(),
+        ]);
+    }
+    if !map.exists() {
+        crate::lodestar_ok(&[
+            "map",
+            "build",
+            "--world",
+            world.to_str().unwrap(),
+            "--out",
+            map.to_str().unwrap(),
+            "--detector",
+            "orb",
+        ]);
+    }
+    (world, map)
+}
+
+/// A fresh scratch folder for test `name`.
+pub fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("lodestar-pipeline-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The default scenario over the shared test world.
+pub fn default_scenario(dir: &Path) -> PathBuf {
+    let (world, map) = default_world();
+    let path = dir.join("scenario.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "name = \"default\"\nworld = \"{}\"\nmap = \"{}\"\n",
+            world.display(),
+            map.display()
+        ),
+    )
+    .unwrap();
+    path
+}
+
+/// A unique run name, so that parallel tests never share services.
+pub fn run_name(test: &str) -> String {
+    format!("t{}-{test}", std::process::id())
+}
+
+/// `lodestar run` in lockstep at the test seed for `seconds` over `scenario`,
+/// writing into `out`, as run `run`, with `extra` flags.
+pub fn run_command(
+    scenario: &Path,
+    out: &Path,
+    run: &str,
+    seconds: f64,
+    extra: &[&str],
+) -> Command {
+    let mut cmd = Command::new(crate::binary("lodestar"));
+    cmd.args(["run", "--mode", "lockstep", "--seed"])
+        .arg(crate::flight_seed().to_string())
+        .arg("--duration")
+        .arg(seconds.to_string())
+        .arg("--scenario")
+        .arg(scenario)
+        .arg("--out")
+        .arg(out)
+        .arg("--run")
+        .arg(run)
+        .args(extra);
+    cmd
+}
+
+/// The stderr of a run that must have succeeded; panics with it otherwise.
+pub fn succeed(out: Output, what: &str) -> String {
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{what} failed:\n{stderr}");
+    stderr
+}
+
+/// `out/report.json`.
+pub fn report(out: &Path) -> Value {
+    let text = std::fs::read_to_string(out.join("report.json")).expect("report.json");
+    serde_json::from_str(&text).expect("report.json is JSON")
+}
+
+/// Per tick, the estimate's columns of `trace.csv` as written (bit-exact text).
+pub fn estimates(out: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(out.join("trace.csv")).expect("trace.csv");
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            format!("{},{}", f[0], f[10..19].join(","))
+        })
+        .collect()
+}
+
+/// A JSON number, or a panic that shows the value.
+pub fn num(v: &Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("{v} is not a number"))
+}
+
+/// Waits until the run's truth reaches `tick`.
+pub fn wait_for_tick(run: &str, tick: u64, child: &mut std::process::Child) {
+    let bus = Bus::new(run, "watcher", 9998).expect("bus");
+    let truth = bus.input::<Truth>(Topic::Truth, 512).unwrap();
+    let mut metrics = Metrics::new("watcher", 0, 1);
+    let start = Instant::now();
+    loop {
+        if truth
+            .drain(&mut metrics)
+            .iter()
+            .any(|t| t.stamp.tick >= tick)
+        {
+            return;
+        }
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the run ended ({status}) before tick {tick}");
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(600),
+            "tick {tick} never came"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
