@@ -122,9 +122,40 @@ fn closed_loop_tracking_stays_bounded_under_wind() {
     let r = report();
     println!("tracking RMSE {:.2} m", r.tracking_rmse_m);
     // In the gaps the UAV follows an estimate that drifts by tens of metres
-    // (fig. 10); over the flight the true path stays within that.
-    assert!(r.tracking_rmse_m < 3.0 * stats("pkf").rmse_m + 10.0);
-    assert!(r.tracking_rmse_m.is_finite() && r.tracking_rmse_m < 100.0);
+    // (fig. 10). Measured on these 200 flights (seed 2015, so the figure is
+    // the same every run): 27.2 m. 32 m is that plus 18%, room for a
+    // change that reorders floating point, not for a worse controller.
+    assert!(
+        r.tracking_rmse_m.is_finite() && r.tracking_rmse_m <= 32.0,
+        "tracking RMSE {:.2} m (measured 27.2 m)",
+        r.tracking_rmse_m
+    );
+}
+
+#[test]
+fn pkf_error_stays_at_what_was_measured() {
+    // Measured on these 200 flights (seed 2015, deterministic): RMSE 20.2 m
+    // over whole flights (most of it the drift through the observation
+    // gaps), 1.22 m inside the observation areas. The bounds are 15% above
+    // (room for floating-point reordering, none for a worse filter: with a
+    // tenth of its process noise the PKF's observed RMSE is 1.56 m). The
+    // EKF, given the same bearings, is the yardstick: the PKF may not fall
+    // more than 5% behind it (measured: 3%).
+    let (pkf, ekf) = (stats("pkf"), stats("ekf"));
+    assert!(pkf.rmse_m <= 23.2, "PKF RMSE {:.2} m (measured 20.2 m)", pkf.rmse_m);
+    assert!(
+        pkf.rmse_observed_m <= 1.40,
+        "PKF observed RMSE {:.3} m (measured 1.22 m)",
+        pkf.rmse_observed_m
+    );
+    assert!(
+        pkf.rmse_m <= 1.05 * ekf.rmse_m && pkf.rmse_observed_m <= 1.05 * ekf.rmse_observed_m,
+        "PKF {:.2} / {:.3} m against EKF {:.2} / {:.3} m",
+        pkf.rmse_m,
+        pkf.rmse_observed_m,
+        ekf.rmse_m,
+        ekf.rmse_observed_m
+    );
 }
 
 #[test]
