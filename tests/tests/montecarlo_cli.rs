@@ -34,6 +34,7 @@ fn montecarlo_prints_the_contract_and_dumps_the_files() {
         assert_eq!(f["bias_m"].as_array().unwrap().len(), 3, "{name}");
         let ci = f["bias_ci95_m"].as_array().unwrap();
         assert_eq!(ci.len(), 3);
+        // Each axis's interval is [low, high].
         for pair in ci {
             let pair = pair.as_array().unwrap();
             assert!(pair[0].as_f64().unwrap() <= pair[1].as_f64().unwrap());
@@ -54,7 +55,10 @@ fn montecarlo_prints_the_contract_and_dumps_the_files() {
     assert_eq!(h, "run,t,lx,ly,lz,phi,lambda");
     let (h, estimate_rows) = header("estimates.csv");
     assert_eq!(h, "run,t,filter,x,y,z,vx,vy,vz,pxx,pyy,pzz");
+    // 6 runs of the default 209 s route at 10 Hz: 12,552 rows (measured);
+    // 1000 a run catches a dump that stops early or keeps only some runs.
     assert!(truth_rows > 6 * 1000);
+    // Landmarks are seen in 47% of ticks here: 47,136 rows, 3.8 a tick.
     assert!(
         measurement_rows > truth_rows,
         "8 landmarks per observed tick"

@@ -69,6 +69,7 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
     // allowing for the few independent samples a 32 s flight's errors hold.
     let r = report(&plain);
     assert_eq!(r["mode"], "lockstep");
+    // 32 s at 10 Hz: ticks 0..=320, and lockstep serves each one.
     assert_eq!(r["frames"], 321, "{r}");
     assert_eq!(r["lost_frames"], 0, "{r}");
     for s in STAGES {
@@ -93,13 +94,16 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
     assert!(num(&a["tracking_rmse_m"]) <= 12.0, "{a}");
     assert!(num(&a["max_position_error_m"]) <= 40.0, "{a}");
     assert!((0.3..=2.0).contains(&num(&a["anees"])), "{a}");
-    // Most frames over the map give a fix (measured: 272 of 321).
+    // Most frames over the map give a fix (measured: 272 of 321, 85%; 0.7
+    // leaves about 1.2x).
     assert!(num(&a["fixes"]) >= 0.7 * 321.0, "{a}");
+    // Control times every command from its frame's capture: one per tick.
     assert!(num(&r["end_to_end"]["count"]) >= 321.0, "{r}");
 
     // Swapped: five hand-overs, nothing lost, and the very same flight.
     let s = report(&swapped);
     let events = s["swaps"].as_array().expect("swaps");
+    // One --swap-at per stage.
     assert_eq!(events.len(), 5, "{s}");
     for e in events {
         assert_eq!(e["lost_frames"], 0, "{e}");
@@ -121,6 +125,7 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
     // launcher saw last, the run completes, and again the same flight.
     let c = report(&crashed);
     let restarts = c["restarts"].as_array().expect("restarts");
+    // One --kill-at per stage.
     assert_eq!(restarts.len(), 5, "{c}");
     for e in restarts {
         assert_eq!(e["cause"], "signal 9", "{e}");
@@ -235,6 +240,7 @@ fn malformed_messages_are_rejected_and_counted_while_stats_and_swap_work() {
     ]);
     succeed(swap.clone(), "lodestar swap");
     let answer: Value = serde_json::from_slice(&swap.stdout).expect("swap prints JSON");
+    // Asked after truth reached tick 30, so the hand-over cannot be earlier.
     assert!(
         answer["took_over_at_tick"].as_u64().unwrap() >= 30,
         "{answer}"
@@ -245,7 +251,9 @@ fn malformed_messages_are_rejected_and_counted_while_stats_and_swap_work() {
         "run with injected messages",
     );
     let r = report(&out);
-    // Each stage rejected what was meant for it and went on serving every frame.
+    // Each stage rejected what was meant for it and went on serving every frame:
+    // at least one rejection per malformed message inject_malformed sent to its
+    // inputs (named in each message).
     let rejected = |s: &str| r["stages"][s]["rejected_inputs"].as_u64().unwrap();
     assert!(rejected("source") >= 1, "commands: {r}");
     assert!(rejected("features") >= 2, "frames and estimates: {r}");
@@ -254,6 +262,7 @@ fn malformed_messages_are_rejected_and_counted_while_stats_and_swap_work() {
     assert!(rejected("control") >= 1, "estimates: {r}");
     let reasons = r["stages"]["features"]["rejections"].to_string();
     assert!(reasons.contains("frame.width*height"), "{reasons}");
+    // 25 s at 10 Hz: ticks 0..=250, none lost to the bad messages.
     assert_eq!(r["frames"], 251);
     assert_eq!(r["lost_frames"], 0, "{r}");
     assert_eq!(r["stages"]["pkf"]["count"], 251, "{r}");
@@ -330,8 +339,11 @@ fn sigint_stops_every_stage_cleanly_with_a_partial_report() {
     assert!(stderr.contains("interrupted"), "{stderr}");
     let r = report(&out);
     let frames = r["frames"].as_u64().unwrap();
+    // Interrupted after truth reached tick 20 and before the full 60 s
+    // flight's 601 frames: a partial report, neither empty nor complete.
     assert!((20..601).contains(&frames), "{r}");
-    // Every stage was asked to stop, wrote its histograms and left.
+    // Every stage was asked to stop, wrote its histograms and left; each had
+    // served the 20 ticks seen before the signal.
     for s in STAGES {
         assert!(r["stages"][s]["count"].as_u64().unwrap() >= 20, "{s}: {r}");
     }

@@ -69,26 +69,33 @@ fn pose_prints_the_contract_json_and_the_right_pose() {
             .map(|x| x.as_f64().unwrap())
             .collect();
         let inliers = v["inliers"].as_array().unwrap();
+        // The contract: at least one RANSAC iteration ran, and it took time.
         assert!(v["iterations"].as_u64().unwrap() >= 1);
         assert!(v["time_us"].as_f64().unwrap() > 0.0);
-        // R is the paper's A: orthogonal and close to the truth.
+        // R is the paper's A: orthogonal (to f64 rounding, which the JSON
+        // keeps: 1e-9 is far above it) and close to the truth.
         assert!((a * a.transpose() - Matrix3::identity()).norm() < 1e-9);
         let angle =
             lodestar_geometry::pose::rotation_angle(&(a * scene.truth.rotation.transpose()));
+        // 0.5 deg moves the image centre by 554 px x 8.7 mrad = 4.8 px, past
+        // the 3 px inlier threshold: a fix off by that much has lost its inliers.
         assert!(
             angle.to_degrees() < 0.5,
             "rotation off by {} deg",
             angle.to_degrees()
         );
-        // 10 m is above the largest 99.9% Cramér-Rao semi-axis of this scene
-        // (about 6 m, printed by the geometry crate's ransac_accuracy test).
+        // 10 m is twice the largest 99.9% Cramér-Rao semi-axis of scenes of
+        // this spec (5.0 m over ransac_accuracy's 60 frames at 50% outliers).
         let err = nalgebra::Vector3::new(b[0], b[1], b[2]) - scene.truth.centre;
         assert!(
             err.norm() < 10.0,
             "{solver}: centre off by {} m",
             err.norm()
         );
-        // About half the matches are right; the inliers are those.
+        // Exactly 250 of the 500 matches are right (the spec's 50%); a 3 px
+        // threshold keeps 98.9% of 1 px-noise inliers (χ²₂ at 9), about 247,
+        // so 240 allows 4% missed; every inlier must be a right match (below),
+        // so only 250 is reachable above.
         assert!(
             inliers.len() >= 240 && inliers.len() <= 260,
             "{} inliers",

@@ -51,6 +51,8 @@ fn generate_preview_and_build_a_map() {
     ]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("landmarks (orb)"), "{stderr}");
+    // Measured: 6,358 landmarks in 381,744 bytes (60 a landmark); under 10 kB
+    // would be a map of fewer than about 170, one that found almost nothing.
     assert!(std::fs::metadata(&map).unwrap().len() > 10_000);
 
     // An area outside the world, and a world that is not there.

@@ -48,6 +48,8 @@ mod tests {
         );
         // A point ahead (north) images at positive x.
         let p = pose.to_camera(&Vector3::new(0.0, 100.0, 0.0));
+        // A point in the flight's vertical plane images on y = 0, up to f64
+        // rounding of 500 m coordinates (about 1e-13 m).
         assert!(p.x > 0.0 && p.y.abs() < 1e-9 && p.z > 0.0);
     }
 
@@ -64,7 +66,9 @@ mod tests {
             })
             .sum::<f64>()
             / n as f64;
-        // |ω|² of three N(0, σ²) components has mean 3σ².
+        // |ω|² of three N(0, σ²) components has mean 3σ²; the mean of 4000
+        // χ²₃/3 draws has a standard error of √(2/3) / √4000 = 0.013, so 0.1
+        // is 7.7 of them (measured 1.017).
         assert!((mean_sq / 3e-4 - 1.0).abs() < 0.1, "{mean_sq}");
     }
 }

@@ -156,6 +156,7 @@ mod tests {
         let x = State::new(1.0, 2.0, 3.0, 50.0, -5.0, 2.0);
         let a = Vector3::new(1.0, -2.0, 0.5);
         let expected = m.f() * x + m.b() * a;
+        // The same arithmetic in another order: f64 rounding of 50 m/s values.
         assert!((m.step(&x, &a) - expected).norm() < 1e-12);
     }
 
@@ -181,6 +182,8 @@ mod tests {
             sum_sq += uav.state[3] * uav.state[3];
         }
         let sigma = (sum_sq / n as f64).sqrt();
+        // A standard deviation from 20,000 draws has a standard error of
+        // σ / √(2n) = 0.0025: 0.02 is 8 of them (measured 0.5012).
         assert!((sigma - 0.5).abs() < 0.02, "{sigma}");
     }
 

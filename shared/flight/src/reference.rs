@@ -160,10 +160,14 @@ mod tests {
     #[test]
     fn passes_through_waypoints_at_about_cruise_speed() {
         let r = trajectory();
+        // The spline interpolates its knots: f64 rounding of km coordinates
+        // (6000 m x 2.2e-16 = 1.3e-12 m) is far below 1e-9.
         assert!((r.at(0.0).position - Vector3::new(0.0, 0.0, 1000.0)).norm() < 1e-9);
         assert!((r.at(r.duration()).position - Vector3::new(6000.0, 200.0, 1200.0)).norm() < 1e-9);
         for k in 0..100 {
             let speed = r.at(r.duration() * k as f64 / 100.0).velocity.norm();
+            // Measured 47.2 to 54.5 m/s along this route (knot times from
+            // chords at 50 m/s); the band leaves 7 m/s either side.
             assert!((40.0..62.0).contains(&speed), "speed {speed}");
         }
     }
@@ -175,6 +179,9 @@ mod tests {
         let h = 1e-4;
         let num_v = (r.at(t + h).position - r.at(t - h).position) / (2.0 * h);
         let num_a = (r.at(t + h).velocity - r.at(t - h).velocity) / (2.0 * h);
+        // Central differences: rounding eps |x| / h = 2.2e-16 x 6000 m / 1e-4 s
+        // = 1.3e-8 m/s for v (measured 1.3e-9), less for a (measured 3.5e-11);
+        // truncation h²/6 |d³x/dt³| is smaller still. 1e-5 is far above both.
         assert!((num_v - r.at(t).velocity).norm() < 1e-5);
         assert!((num_a - r.at(t).acceleration).norm() < 1e-5);
     }
@@ -189,10 +196,13 @@ mod tests {
             let next = r.at_tick(k + 1, dt);
             let predicted_v = now.velocity + now.acceleration * dt;
             let predicted_p = now.position + now.velocity * dt + now.acceleration * (0.5 * dt * dt);
+            // Exact by the choice of a_nom (module doc) up to f64 rounding of
+            // 50 m/s; measured 0 on all 500 ticks.
             assert!((predicted_v - next.velocity).norm() < 1e-9);
             worst = worst.max((predicted_p - next.position).norm());
         }
-        // The jerk term: under a millimetre per tick on this trajectory.
+        // The jerk term: under a millimetre per tick on this trajectory
+        // (measured 5.8e-6 m at worst over 500 ticks).
         assert!(worst < 1e-3, "{worst}");
     }
 

@@ -246,9 +246,11 @@ mod tests {
         };
         let r = ransac(&mut est, &RansacOptions::default());
         assert_eq!(r.model, Some(7));
+        // The 50 copies of 7, and none of the 50 distinct outliers.
         assert_eq!(r.score.inliers, 50);
         // N(0.9999) for w = 0.5, s = 1 is 14: the loop stops there, not at max_iterations.
         assert_eq!(r.iterations, required_iterations(0.9999, 0.5, 1, 10_000));
+        // Local optimisation runs on every new best model: at least the first.
         assert!(est.lo_calls >= 1);
     }
 
@@ -277,6 +279,7 @@ mod tests {
         };
         let r = ransac(&mut est, &opts);
         assert!(r.model.is_none());
+        // Every one of the max_iterations samples is degenerate.
         assert_eq!(r.degenerate_samples, 50);
     }
 
@@ -284,6 +287,7 @@ mod tests {
     fn required_iterations_matches_the_paper() {
         // Paper sec. 2: w = 1/2, N(0.9999) ≈ 69.
         assert_eq!(required_iterations(0.9999, 0.5, 3, 100_000), 69);
+        // All inliers: one sample suffices; none: N is infinite, capped at the maximum.
         assert_eq!(required_iterations(0.99, 1.0, 3, 100), 1);
         assert_eq!(required_iterations(0.99, 0.0, 3, 100), 100);
     }

@@ -1,6 +1,12 @@
 //! Both P3P solvers on 100,000 random well-posed problems without noise: the
 //! true pose must be among the solutions in at least 99.99% of them, within
 //! 1e-6 rad of rotation and 1e-6 relative position error.
+//!
+//! Tolerances: noise-free input, so a right root is off by f64 rounding
+//! only, many orders below 1e-6; 1e-6 still counts an ill-conditioned
+//! problem's root as found, where a wrong root is off by the scene's size.
+//! Measured on this seed: the fast solver finds the truth in 100% of the
+//! problems, the paper's bisection in 99.999% (one miss); 99.99% allows ten.
 
 use lodestar_geometry::{CameraPose, P3pSolver};
 use lodestar_synthetic::{random_p3p_problem, rng_for};
@@ -42,6 +48,7 @@ fn lambda_twist_finds_the_truth() {
         rate * 100.0
     );
     assert!(rate >= 0.9999, "truth found in only {:.4}%", rate * 100.0);
+    // Both solvers return every real solution of P3P: four at most.
     assert!(max_solutions <= 4);
 }
 
@@ -53,5 +60,6 @@ fn paper_solver_finds_the_truth() {
         rate * 100.0
     );
     assert!(rate >= 0.9999, "truth found in only {:.4}%", rate * 100.0);
+    // Both solvers return every real solution of P3P: four at most.
     assert!(max_solutions <= 4);
 }

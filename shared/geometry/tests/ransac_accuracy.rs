@@ -130,13 +130,18 @@ fn the_gate_cuts_iterations_at_least_five_fold() {
         ) {
             gated += fix.iterations;
             gated_fixes += 1;
+            // Twice the largest 99.9% Cramér-Rao semi-axis at 50% outliers
+            // (5.0 m, printed by run(0.5)): a gated fix is as good as a plain one.
             assert!(fix.pose.centre_distance_to(&scene.truth) < 10.0);
         }
     }
     let plain_mean = plain as f64 / FRAMES as f64;
     let gated_mean = gated as f64 / gated_fixes as f64;
     println!("iterations: {plain_mean:.1} without the gate, {gated_mean:.1} with it ({gated_fixes}/{FRAMES} gated fixes)");
+    // What the gate is for (sec. 5): far fewer iterations. Measured 80.7
+    // against 5.9 (13.7x); five-fold leaves 2.7x.
     assert!(gated_mean * 5.0 <= plain_mean);
-    // A prior drawn from its own covariance is contradicted rarely (0.1% by design, plus gate losses).
+    // A prior drawn from its own covariance is contradicted rarely (0.1% by
+    // design, plus gate losses; measured 59 of 60).
     assert!(gated_fixes >= FRAMES - 2);
 }

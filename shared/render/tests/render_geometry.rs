@@ -97,6 +97,7 @@ fn a_world_point_is_rendered_where_it_projects() {
     );
     let mut frame = vec![0u8; 640 * 480];
     let stats = r.render(&pose, &mut frame).unwrap();
+    // The frame's footprint (about 1.2 x 0.9 km) lies inside the 2 km world.
     assert_eq!(stats.misses, 0);
     for (sx, sy) in spots {
         let p = Vector3::new(sx, sy, relief(sx, sy));
@@ -116,11 +117,17 @@ fn a_world_point_is_rendered_where_it_projects() {
         assert!(m > 0.0, "spot at ({sx}, {sy}) not rendered");
         let centroid = Vector2::new(mx / m, my / m);
         let err = (centroid - c).norm();
+        // Half a pixel: the spot is drawn on its own pixel, not a neighbour.
+        // Measured at most 0.015 px on these five spots.
         assert!(
             err < 0.5,
             "spot ({sx}, {sy}) projects to {c:?} but renders at {centroid:?}: {err:.2} px"
         );
         // The ray through that pixel meets the terrain at the point itself.
+        // The renderer's surface is the bilinear one through the f32 posts,
+        // the point is on the analytic relief: bilinear bound
+        // p²/8 (|h_xx| + |h_yy|) = 4/8 (60/170² + 60/230²) = 1.6 mm (measured
+        // 1.3 mm); 5 cm leaves 30x and is still 2.5% of a post.
         let hit = r.cast(&pose, &c).0.unwrap();
         assert!((hit - p).norm() < 0.05, "cast hit {hit:?}, point {p:?}");
     }
@@ -161,6 +168,7 @@ fn points_behind_a_ridge_are_hidden() {
     let pose = wall_view();
     let hidden = Vector3::new(200.0, 0.0, 0.0);
     let seen = Vector3::new(20.0, 0.0, 0.0);
+    // The hidden point is inside the frame, so occlusion is what hides it.
     assert!(camera()
         .project(&pose, &hidden)
         .is_some_and(|c| c.x > 0.0 && c.x < 639.0 && c.y > 0.0 && c.y < 479.0));
@@ -173,7 +181,8 @@ fn points_behind_a_ridge_are_hidden() {
     r.render(&pose, &mut frame).unwrap();
     let c = camera().project(&pose, &hidden).unwrap();
     // The ray meets the wall's face, where the orthophoto blends wall (200)
-    // into ground (50): anything but the ground's 50 behind it.
+    // into ground (50): anything but the ground's 50 behind it (measured 121;
+    // 100 is a third of the way from 50 to 200).
     let v = frame[c.y.round() as usize * 640 + c.x.round() as usize];
     assert!(
         v > 100,
@@ -196,7 +205,8 @@ fn a_wrong_buffer_size_is_an_error() {
 /// Both march exactly to the same crossings (f32 lanes against f64), so
 /// they may differ by rounding only: at most one gray level, except where a
 /// ray grazes an edge and one of them rounds to the other side (at most 1 in
-/// 10^4 pixels, and the hit counts within 10).
+/// 10^4 pixels, and the hit counts within 10). Measured: every pixel within
+/// one gray level and equal hit counts on all five views below.
 fn compare(r: &FrameRenderer<'_>, pose: &CameraPose) -> (lodestar_render::RenderStats, f64, usize) {
     let (w, h) = r.size();
     let (mut fast, mut slow) = (vec![0u8; w * h], vec![0u8; w * h]);
@@ -251,6 +261,8 @@ fn the_packet_renderer_matches_the_scalar_reference() {
         );
         match name {
             "nadir" | "oblique" => assert_eq!(stats.scalar, 0, "{name}: packets take every ray"),
+            // Measured on the edge view: 103,680 scalar rays, 97,795 misses
+            // (a third of the frame is off the world).
             _ => assert!(
                 stats.scalar > 0 && stats.scalar < 640 * 480 && stats.misses > 1000,
                 "edge: tiles off the world go to the scalar march ({stats:?})"
@@ -271,6 +283,7 @@ fn the_packet_renderer_matches_the_scalar_reference() {
         hit_difference <= 10,
         "wall: hits differ by {hit_difference}"
     );
+    // Measured 94,504 scalar rays (31%).
     assert!(
         stats.scalar < 640 * 480 / 2,
         "wall: most rays in packets ({stats:?})"
@@ -288,6 +301,8 @@ fn odd_frame_sizes_and_thread_counts_render_like_the_reference() {
     let r = FrameRenderer::new(&w, camera, 101, 37).with_threads(3);
     let pose = CameraPose::looking_down(Vector3::new(5.0, 8.0, 300.0), 1.1);
     let (stats, within, hit_difference) = compare(&r, &pose);
+    // From 300 m at f = 90 px the footprint is about 340 x 120 m, inside the
+    // 800 m world: every ray hits.
     assert_eq!(stats.hits, 101 * 37);
     assert_eq!(stats.scalar, 0, "packets take every ray");
     assert!(within >= 0.9999 && hit_difference == 0, "{within}");
