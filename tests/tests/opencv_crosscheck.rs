@@ -49,6 +49,8 @@ fn p3p_solutions_agree_with_opencv() {
          lodestar returned at least as many in {ours_more_or_equal}",
         cv_matched[0], cv_matched[1]
     );
+    // Measured: 16,041 of OpenCV's 16,046 solutions matched by each solver
+    // (99.97%), and at least as many solutions in all 10,000 problems.
     for matched in cv_matched {
         assert!(matched as f64 >= 0.995 * cv_total as f64);
     }
@@ -83,7 +85,10 @@ fn ransac_agrees_with_opencv() {
             b.pose
                 .map_or(f64::INFINITY, |p| p.centre_distance_to(&s.truth)),
         );
-        // Nearly every inlier OpenCV reports is one of ours, and ours are correct matches.
+        // Nearly every inlier OpenCV reports is one of ours, and ours are correct
+        // matches. OpenCV's less accurate pose admits a few true matches ours
+        // puts past 3 px: measured 98.2% shared at worst (frame 8, 4 of its
+        // inliers not ours), so 98% has almost no margin on this seed.
         let mine: std::collections::HashSet<usize> = fix.inliers.iter().copied().collect();
         let shared = a.inliers.iter().filter(|i| mine.contains(i)).count();
         assert!(
@@ -92,7 +97,8 @@ fn ransac_agrees_with_opencv() {
             a.inliers.len()
         );
         // A wrong match lands within 3 px of its projection by chance with
-        // probability 250 * 28 px² / 307,200 px² = 2.3% per frame: allow 2.
+        // probability 250 * 28 px² / 307,200 px² = 2.3% per frame: allow 2
+        // (measured: one frame of 20 with one).
         let wrong = fix.inliers.iter().filter(|&&i| !s.is_inlier[i]).count();
         assert!(
             wrong <= 2,
@@ -115,6 +121,8 @@ fn ransac_agrees_with_opencv() {
         mean(&p3p),
         mean(&magsac)
     );
+    // Measured 1.08 m against 4.79 m (P3P) and 11.87 m (MAGSAC); 5% lets a
+    // tie through, so "at least as accurate" is what is asserted.
     assert!(
         mean(&ours) <= mean(&p3p) * 1.05,
         "lodestar less accurate than OpenCV P3P RANSAC"

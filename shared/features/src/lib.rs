@@ -578,6 +578,8 @@ mod downscale_tests {
                 .sum();
             (s as f32 / 4.0).round() as u8
         };
+        // One gray level for the f32 weights' rounding; with weights of 0.5
+        // every sum here is exact, so the two agree exactly in practice.
         for y in 0..hh {
             for x in 0..hw {
                 assert!((half[y * hw + x] as i32 - block(x, y) as i32).abs() <= 1);
@@ -586,6 +588,8 @@ mod downscale_tests {
         let (small, sw, sh) = downscale(&image, w, h, 0.63).unwrap();
         let mean = |v: &[u8]| v.iter().map(|&p| p as f64).sum::<f64>() / v.len() as f64;
         assert_eq!((sw, sh), (40, 30));
+        // Area weights keep the mean (up to f32 weight rounding); rounding
+        // each output pixel to an integer moves it by at most 0.5.
         assert!((mean(&small) - mean(&image)).abs() < 1.0);
     }
 }

@@ -119,12 +119,15 @@ mod tests {
             lp[k] += h;
             let (a1, _) = angles_and_jacobian(&lp, &x).unwrap();
             let num = (a1 - a0) / h;
+            // Forward differences at h = 1e-5 m and 800 m range: truncation
+            // h / (2 r²) = 8e-12, rounding eps π / h = 7e-11; 1e-7 is far above.
             assert!((num[0] - j[(0, k)]).abs() < 1e-7 && (num[1] - j[(1, k)]).abs() < 1e-7);
         }
     }
 
     #[test]
     fn wraps_angles() {
+        // f64 rounding: a few ulps of π (4e-16 each), and of 0.1 unchanged.
         assert!((wrap_angle(3.0 * std::f64::consts::PI) - std::f64::consts::PI).abs() < 1e-12);
         assert!((wrap_angle(-0.1) + 0.1).abs() < 1e-15);
     }

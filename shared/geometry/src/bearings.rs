@@ -146,7 +146,8 @@ mod tests {
             }
             for i in 0..2 {
                 let ratio = var[i].sqrt() / predicted[i];
-                // 20,000 samples give the standard deviation to about 1%.
+                // 20,000 samples give the standard deviation to 1/√(2n) = 0.5%:
+                // 5% is ten of those, with room for the first-order model.
                 assert!((ratio - 1.0).abs() < 0.05, "{d:?} axis {i}: ratio {ratio}");
             }
         }
@@ -179,6 +180,8 @@ mod tests {
         for bearing in &b {
             let d = bearing.landmark - pose.centre;
             let (phi, lambda) = azimuth_elevation(&d);
+            // Noise-free pixels back-projected through the true pose: f64
+            // rounding of the round trip, orders below 1e-9 rad.
             assert!((phi - bearing.phi).abs() < 1e-9 && (lambda - bearing.lambda).abs() < 1e-9);
         }
     }

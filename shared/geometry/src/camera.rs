@@ -114,11 +114,13 @@ mod tests {
         let c = cam.project(&pose, &r).expect("in front");
         let d = cam.world_bearing(&pose, &c).normalize();
         let expected = (r - pose.centre).normalize();
+        // Unit vectors through a projection and back: f64 rounding only.
         assert!((d - expected).norm() < 1e-12);
     }
 
     #[test]
     fn azimuth_elevation_of_axes() {
+        // atan2 of exact axes: within a few ulps of π/2 (2.2e-16 each).
         let (phi, lambda) = azimuth_elevation(&Vector3::new(0.0, 1.0, 0.0));
         assert!((phi - std::f64::consts::FRAC_PI_2).abs() < 1e-15 && lambda.abs() < 1e-15);
         let (_, lambda) = azimuth_elevation(&Vector3::new(1.0, 0.0, -1.0));

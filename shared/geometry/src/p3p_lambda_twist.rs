@@ -440,7 +440,8 @@ mod tests {
 
     #[test]
     fn cubic_roots() {
-        // (x-1)(x-2)(x-3) = x³ - 6x² + 11x - 6.
+        // (x-1)(x-2)(x-3) = x³ - 6x² + 11x - 6. Simple roots of O(1)
+        // coefficients: f64 rounding, a few ulps of 3 (4e-16 each), well below 1e-12.
         let r = largest_real_cubic_root(1.0, -6.0, 11.0, -6.0).unwrap();
         assert!((r - 3.0).abs() < 1e-12);
         // x³ + x + 1: one real root near -0.6823.
@@ -453,6 +454,8 @@ mod tests {
         // det(A + γB) = det A + γ tr(adj(A) B) + γ² tr(A adj(B)) + γ³ det B.
         let (d1, d2) = homogeneous_conics([2.0, 3.5, 1.7], [0.3, -0.2, 0.6]);
         let [c3, c2, c1, c0] = degeneracy_cubic(&d1, &d2);
+        // The same coefficients two ways from O(1) entries: f64 rounding only;
+        // the cubic's value at |γ| up to 3 grows by 27x, hence 1e-10 there.
         assert!((c0 - d1.determinant()).abs() < 1e-12);
         assert!((c1 - trace_of_product(&adjugate(&d1), &d2)).abs() < 1e-12);
         assert!((c2 - trace_of_product(&d1, &adjugate(&d2))).abs() < 1e-12);
@@ -467,6 +470,7 @@ mod tests {
     fn adjugate_times_matrix_is_determinant() {
         let m = Matrix3::new(2.0, 1.0, 0.5, 1.0, 3.0, -1.0, 0.5, -1.0, 4.0);
         let p = adjugate(&m) * m;
+        // Exact in real arithmetic; f64 rounding of O(10) products.
         assert!((p - Matrix3::identity() * m.determinant()).norm() < 1e-12);
     }
 }

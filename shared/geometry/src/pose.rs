@@ -98,6 +98,7 @@ mod tests {
     fn looking_down_is_a_proper_rotation_with_axis_down() {
         let pose = CameraPose::looking_down(Vector3::new(1.0, 2.0, 3.0), 0.7);
         let a = pose.rotation;
+        // Built from cos and sin of one angle: f64 rounding, a few ulps of 1.
         assert!((a * a.transpose() - Matrix3::identity()).norm() < 1e-14);
         assert!((a.determinant() - 1.0).abs() < 1e-14);
         // A point straight below is on the optical axis, in front.
@@ -109,12 +110,15 @@ mod tests {
     fn translation_round_trip() {
         let pose = CameraPose::looking_down(Vector3::new(5.0, -2.0, 300.0), -1.2);
         let back = CameraPose::from_rotation_translation(pose.rotation, pose.translation());
+        // f64 rounding of a 300 m centre through two rotations (ulp 5.7e-14).
         assert!(back.centre_distance_to(&pose) < 1e-12);
     }
 
     #[test]
     fn rotation_angle_small_and_large() {
         let r = Rotation3::new(Vector3::new(1e-9, 0.0, 0.0)).into_inner();
+        // 1e-9 relative: atan2 keeps it, where acos of the trace would give 0
+        // (1 - θ²/2 rounds to 1 for θ below about 1.5e-8).
         assert!((rotation_angle(&r) - 1e-9).abs() < 1e-18);
         let r = Rotation3::new(Vector3::new(0.0, 3.0, 0.0)).into_inner();
         assert!((rotation_angle(&r) - 3.0).abs() < 1e-12);

@@ -245,7 +245,9 @@ fn a_fix_that_contradicts_the_prediction_is_rejected() {
             mahalanobis_sq,
             threshold,
         } => {
+            // 80² / (100 + 1): prior plus fix covariance, exact up to f64 rounding.
             assert!((mahalanobis_sq - 6400.0 / 101.0).abs() < 1e-9);
+            // χ²₃ at 0.999 is 16.266 (tables give three decimals).
             assert!((threshold - 16.266).abs() < 1e-2);
         }
         other => panic!("{other:?}"),

@@ -40,7 +40,9 @@ mod tests {
     #[test]
     fn anees_bounds_for_200_runs() {
         let (lo, hi) = anees_bounds95(200, 3);
-        // χ²(600) quantiles 533.0 and 670.8 over 600.
+        // χ²(600) quantiles 533.0 and 670.8 over 600. The table's one decimal
+        // is 1e-4 after dividing; 2e-3 is looser than needed, still 1% of the
+        // interval's 0.23 width.
         assert!(
             (lo - 0.8884).abs() < 2e-3 && (hi - 1.1180).abs() < 2e-3,
             "{lo} {hi}"
@@ -52,6 +54,7 @@ mod tests {
         let s = vec![Vector3::new(1.0, 2.0, 3.0); 10];
         let (m, ci) = mean_with_ci95(&s);
         assert_eq!(m, Vector3::new(1.0, 2.0, 3.0));
+        // Zero spread: the interval is the mean itself, up to f64 rounding.
         assert!((ci[0].0 - 1.0).abs() < 1e-12 && (ci[0].1 - 1.0).abs() < 1e-12);
     }
 }

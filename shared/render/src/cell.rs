@@ -139,9 +139,12 @@ mod tests {
                 },
             );
             let (gap, s) = crossing(&p, dir, exit);
+            // The same bilinear sum in another order: f64 rounding of 20 m heights.
             assert!((gap - (z - surface(fu, fv))).abs() < 1e-12);
             assert!(s.is_finite() && s <= exit, "a root inside the cell: {s}");
             let at = |s: f64| z + s * dir[2] - surface(fu + s * dir[0], fv + s * dir[1]);
+            // A closed-form quadratic root: f64 rounding, amplified where the
+            // ray meets the patch at a shallow angle, stays far below 1e-9 m.
             assert!(at(s).abs() < 1e-9, "on the surface: {}", at(s));
             for k in 0..100 {
                 assert!(at(s * k as f64 / 100.0) > 0.0, "above before the root");

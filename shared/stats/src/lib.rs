@@ -142,6 +142,7 @@ mod tests {
         ];
         for (p, dof, expected) in cases {
             let q = chi2_quantile(p, dof);
+            // The tables give three decimals: 5e-4 rounding, 1e-3 with margin.
             assert!(
                 (q - expected).abs() < 1e-3,
                 "chi2_quantile({p}, {dof}) = {q}, table says {expected}"
@@ -154,6 +155,9 @@ mod tests {
         for dof in [3.0, 30.0, 600.0, 3000.0] {
             for p in [0.025, 0.5, 0.975] {
                 let q = chi2_quantile(p, dof);
+                // Bisection stops at 1e-12 relative in q: the CDF moves by
+                // pdf(q) q 1e-12, under 2e-11 even at 3000 dof (pdf q is about
+                // √(dof / 4π) = 15 there); 1e-9 leaves room for the CDF's own.
                 assert!((chi2_cdf(q, dof) - p).abs() < 1e-9, "dof {dof} p {p}");
             }
         }
