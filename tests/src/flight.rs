@@ -152,6 +152,8 @@ pub fn wait_for_tick(run: &str, tick: u64, child: &mut std::process::Child) {
         if let Some(status) = child.try_wait().unwrap() {
             panic!("the run ended ({status}) before tick {tick}");
         }
+        // A guard against a hung run, not a speed bound: callers wait for
+        // tick 30 at most, 3 s of flight, so 10 min holds on any loaded machine.
         assert!(
             start.elapsed() < Duration::from_secs(600),
             "tick {tick} never came"

@@ -102,6 +102,7 @@ mod tests {
                 &uav.position(),
                 &uav.state.fixed_rows::<3>(3).into_owned(),
             );
+            // The contract: every command is saturated into the limits.
             for i in 0..3 {
                 assert!(a[i] >= controller.limits.min[i] && a[i] <= controller.limits.max[i]);
             }
@@ -111,7 +112,8 @@ mod tests {
         // Under saturation eq. 23 overshoots (its gains are one-step optimal,
         // not time optimal): the error swings through zero several times with
         // decaying amplitude and is gone after about 56 s here. It is below
-        // 1 cm over the last 20 s, and never exceeds the initial 108 m offset.
+        // 1 cm over the last 20 s, and never exceeds the initial 108 m offset
+        // (|(80, -60, 40)| = 107.7 m).
         let late = errors[600..].iter().cloned().fold(0.0, f64::max);
         assert!(late < 0.01, "max error over the last 20 s: {late} m");
         let worst = errors.iter().cloned().fold(0.0, f64::max);

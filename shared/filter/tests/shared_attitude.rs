@@ -84,6 +84,7 @@ fn monte_carlo(joint: bool) -> (f64, Vector3<f64>) {
         } else {
             filter.correct(&prior, &bearings)
         };
+        // Eight finite bearings of distant landmarks: none to reject.
         assert_eq!(c.accepted, 8);
         let e = c.estimate.position() - truth;
         let p = c.estimate.position_covariance();
@@ -97,19 +98,22 @@ fn monte_carlo(joint: bool) -> (f64, Vector3<f64>) {
 fn the_joint_update_is_consistent_when_bearings_share_the_attitude_error() {
     let (nees, mean_error) = monte_carlo(true);
     // The mean of 400 χ²₃ draws: 3 with a standard deviation of 0.12; a
-    // first-order filter on these geometries stays within ±0.5.
+    // first-order filter on these geometries stays within ±0.5 (measured 2.79).
     assert!(
         (2.5..=3.5).contains(&nees),
         "joint update: mean position NEES {nees:.2}, expected 3"
     );
     // Unbiased: the shared error moves the position by about 3 m (1000 m
-    // times 3 mrad), so its mean over 400 frames is within 0.5 m.
+    // times 3 mrad), so its mean over 400 frames is within 0.5 m (standard
+    // error 3 / √400 = 0.15 m an axis; measured 0.16 m).
     assert!(
         mean_error.norm() < 0.5,
         "joint update: mean error {mean_error:?}"
     );
     let (independent, _) = monte_carlo(false);
     eprintln!("NEES joint {nees:.3}, mean error {mean_error:?}; independent {independent:.2}");
+    // Measured NEES 42.4 taken as independent against 2.79 jointly (15x):
+    // 3x is a margin of five on what tells the two updates apart.
     assert!(
         independent > 3.0 * nees,
         "taken as independent the bearings must look overconfident: NEES {independent:.1}"
