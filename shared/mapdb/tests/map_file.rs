@@ -35,8 +35,8 @@ fn temp(name: &str) -> std::path::PathBuf {
 fn round_trip_and_spatial_index() {
     let world = small_world(11);
     let map = map_of(&world);
-    // `lodestar map build` on this world and area writes 2,438 landmarks; 500
-    // still gives the index query below a few hundred to return.
+    // Measured 2,438 landmarks on this world and area; 500 still gives the
+    // index query below a few hundred to return.
     assert!(map.landmarks.len() > 500);
     let path = temp("roundtrip");
     map.save(&path).unwrap();
