@@ -77,8 +77,8 @@ fn pose_prints_the_contract_json_and_the_right_pose() {
         assert!((a * a.transpose() - Matrix3::identity()).norm() < 1e-9);
         let angle =
             lodestar_geometry::pose::rotation_angle(&(a * scene.truth.rotation.transpose()));
-        // 0.5 deg moves the image centre by 554 px x 8.7 mrad = 4.8 px, past
-        // the 3 px inlier threshold: a fix off by that much has lost its inliers.
+        // 0.5 deg of roll or pitch shifts the image by 554 px x 8.7 mrad =
+        // 4.8 px, past the 3 px inlier threshold: such a fix has lost its inliers.
         assert!(
             angle.to_degrees() < 0.5,
             "rotation off by {} deg",
@@ -94,8 +94,8 @@ fn pose_prints_the_contract_json_and_the_right_pose() {
         );
         // Exactly 250 of the 500 matches are right (the spec's 50%); a 3 px
         // threshold keeps 98.9% of 1 px-noise inliers (χ²₂ at 9), about 247,
-        // so 240 allows 4% missed; every inlier must be a right match (below),
-        // so only 250 is reachable above.
+        // so 240 allows 4% missed; every inlier must be a right match (checked
+        // below), so there are at most 250 and the upper bound is slack.
         assert!(
             inliers.len() >= 240 && inliers.len() <= 260,
             "{} inliers",

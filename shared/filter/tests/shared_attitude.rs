@@ -113,7 +113,7 @@ fn the_joint_update_is_consistent_when_bearings_share_the_attitude_error() {
     let (independent, _) = monte_carlo(false);
     eprintln!("NEES joint {nees:.3}, mean error {mean_error:?}; independent {independent:.2}");
     // Measured NEES 42.4 taken as independent against 2.79 jointly (15x):
-    // 3x is a margin of five on what tells the two updates apart.
+    // 3x tells the two updates apart with a factor of five to spare.
     assert!(
         independent > 3.0 * nees,
         "taken as independent the bearings must look overconfident: NEES {independent:.1}"
