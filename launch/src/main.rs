@@ -4,6 +4,7 @@
 mod bench_cmd;
 mod correspondences_csv;
 mod demo;
+mod locate_cmd;
 mod map_cmd;
 mod montecarlo_cmd;
 mod pipeline;
@@ -24,6 +25,8 @@ struct Cli {
 enum Command {
     /// Camera pose from 2D-3D correspondences (CSV `u,v,x,y,z`), printed as JSON.
     Pose(pose_cmd::PoseArgs),
+    /// One photo located against the map (with or without a position prior), printed as JSON.
+    Locate(locate_cmd::LocateArgs),
     /// Pose fixes along a synthetic flight over relief, with and without the
     /// prediction gate, against ground truth.
     Demo(demo::DemoArgs),
@@ -50,6 +53,7 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Pose(args) => pose_cmd::run(&args),
+        Command::Locate(args) => locate_cmd::run(&args),
         Command::Demo(args) => demo::run(&args),
         Command::Montecarlo(args) => montecarlo_cmd::run(&args),
         Command::World(args) => world_cmd::run(&args),

@@ -56,6 +56,33 @@ impl Default for BuildOptions {
     }
 }
 
+/// Where a map's world lies on the Earth and what its template is like,
+/// carried in the map file (format version 2), so that a map alone can
+/// report a fix in WGS 84 (`lodestar locate`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct MapGeoref {
+    /// The world's CRS as `world.json` gives it (`EPSG:NNNN` or WKT).
+    pub crs: String,
+    /// CRS easting and northing of local (0, 0).
+    pub local_origin: [f64; 2],
+    /// Ground size of a template pixel, m.
+    pub template_gsd: f64,
+    /// Lowest and highest terrain height of the world, m.
+    pub heights: (f64, f64),
+}
+
+impl MapGeoref {
+    /// The geo-reference of `world`.
+    pub fn of(world: &World) -> Self {
+        Self {
+            crs: world.manifest.crs.clone(),
+            local_origin: world.manifest.local_origin,
+            template_gsd: world.template.geo.pixel,
+            heights: world.height_range(),
+        }
+    }
+}
+
 /// The map database in memory.
 #[derive(Clone, PartialEq)]
 pub struct MapDatabase {
@@ -75,6 +102,8 @@ pub struct MapDatabase {
     pub grid_size: (u32, u32),
     /// `cell_starts[c]..cell_starts[c+1]` are the landmarks of cell `c` (row-major from south-west).
     pub cell_starts: Vec<u32>,
+    /// The world's geo-reference; `None` for a map file of format version 1.
+    pub georef: Option<MapGeoref>,
 }
 
 impl std::fmt::Debug for MapDatabase {
@@ -149,14 +178,16 @@ impl MapDatabase {
             }
             progress(done + 1, areas.len());
         }
-        Ok(Self::indexed(
+        let mut map = Self::indexed(
             options.detector,
             crate::world_fingerprint(world),
             landmarks,
             descriptors,
             family.bytes(),
             options.cell_size,
-        ))
+        );
+        map.georef = Some(MapGeoref::of(world));
+        Ok(map)
     }
 
     /// Sorts landmarks into the grid index.
@@ -213,6 +244,7 @@ impl MapDatabase {
             grid_origin: (x0, y0),
             grid_size: (nx, ny),
             cell_starts,
+            georef: None,
         }
     }
 

@@ -5,10 +5,13 @@ use std::path::{Path, PathBuf};
 use lodestar_features::DetectorKind;
 use nalgebra::Vector3;
 
-use crate::database::{Landmark, MapDatabase};
+use crate::database::{Landmark, MapDatabase, MapGeoref};
 
 const MAGIC: &[u8; 8] = b"LDSTRMAP";
-const VERSION: u32 = 1;
+/// The version written; version 1 (without the georef block) is still read.
+const VERSION: u32 = 2;
+/// Longest CRS text accepted in a map file (a WKT is a few kB).
+const MAX_CRS: usize = 1 << 16;
 
 /// Why a map file could not be read or written.
 #[derive(Debug, thiserror::Error)]
@@ -28,7 +31,9 @@ pub enum MapFileError {
         path: PathBuf,
     },
     /// Written by another format version.
-    #[error("map file {path} has format version {found}, this lodestar reads version {VERSION}")]
+    #[error(
+        "map file {path} has format version {found}, this lodestar reads versions 1 to {VERSION}"
+    )]
     Version {
         /// The file.
         path: PathBuf,
@@ -101,6 +106,8 @@ impl Reader<'_> {
 
 const HEADER: usize = 8 + 4 + 1 + 2 + 1 + 8 + 8 + 8 + 8 + 8 + 4 + 4;
 const LANDMARK: usize = 3 * 8 + 4;
+/// The georef block of version 2 without its CRS text.
+const GEOREF: usize = 5 * 8 + 4;
 
 impl MapDatabase {
     /// Writes the map to `path`.
@@ -121,6 +128,24 @@ impl MapDatabase {
         out.extend_from_slice(&self.grid_origin.1.to_le_bytes());
         out.extend_from_slice(&self.grid_size.0.to_le_bytes());
         out.extend_from_slice(&self.grid_size.1.to_le_bytes());
+        let empty = MapGeoref {
+            crs: String::new(),
+            local_origin: [0.0; 2],
+            template_gsd: 0.0,
+            heights: (0.0, 0.0),
+        };
+        let g = self.georef.as_ref().unwrap_or(&empty);
+        for v in [
+            g.local_origin[0],
+            g.local_origin[1],
+            g.template_gsd,
+            g.heights.0,
+            g.heights.1,
+        ] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(&(g.crs.len() as u32).to_le_bytes());
+        out.extend_from_slice(g.crs.as_bytes());
         for s in &self.cell_starts {
             out.extend_from_slice(&s.to_le_bytes());
         }
@@ -158,7 +183,7 @@ impl MapDatabase {
             at: 8,
         };
         let version = r.u32();
-        if version != VERSION {
+        if !(1..=VERSION).contains(&version) {
             return Err(MapFileError::Version {
                 path: p(),
                 found: version,
@@ -185,9 +210,30 @@ impl MapDatabase {
             .checked_mul(ny as usize)
             .filter(|&c| c > 0 && c < 1 << 28);
         let cells = cells.ok_or_else(|| invalid(format!("index grid {nx} x {ny}")))?;
+        // Version 2: the georef block's numbers and the length of its CRS text.
+        let (georef_numbers, crs_len) = if version >= 2 {
+            if bytes.len() < HEADER + GEOREF + 4 {
+                return Err(MapFileError::Truncated {
+                    path: p(),
+                    len: bytes.len(),
+                    needed: HEADER + GEOREF + 4,
+                });
+            }
+            let numbers = [r.f64(), r.f64(), r.f64(), r.f64(), r.f64()];
+            let len = r.u32() as usize;
+            if len > MAX_CRS {
+                return Err(invalid(format!(
+                    "CRS text of {len} bytes (at most {MAX_CRS})"
+                )));
+            }
+            (Some(numbers), len)
+        } else {
+            (None, 0)
+        };
+        let georef_bytes = if version >= 2 { GEOREF + crs_len } else { 0 };
         let needed = count
             .checked_mul(LANDMARK + descriptor_bytes)
-            .and_then(|v| v.checked_add(HEADER + 4 * (cells + 1) + 4));
+            .and_then(|v| v.checked_add(HEADER + georef_bytes + 4 * (cells + 1) + 4));
         let needed = needed.ok_or_else(|| invalid(format!("{count} landmarks")))?;
         if bytes.len() < needed {
             return Err(MapFileError::Truncated {
@@ -220,6 +266,32 @@ impl MapDatabase {
                 });
             }
         }
+        let georef = match georef_numbers {
+            Some([e, n, gsd, lo, hi]) => {
+                let crs = std::str::from_utf8(&bytes[r.at..r.at + crs_len])
+                    .map_err(|_| invalid("the CRS is not UTF-8 text".into()))?
+                    .to_string();
+                r.at += crs_len;
+                if crs.is_empty() {
+                    None // written from a map without a georef
+                } else if ![e, n, gsd, lo, hi].iter().all(|v| v.is_finite())
+                    || gsd <= 0.0
+                    || lo > hi
+                {
+                    return Err(invalid(format!(
+                        "georef: origin ({e}, {n}), template pixel {gsd} m, heights {lo} to {hi} m"
+                    )));
+                } else {
+                    Some(MapGeoref {
+                        crs,
+                        local_origin: [e, n],
+                        template_gsd: gsd,
+                        heights: (lo, hi),
+                    })
+                }
+            }
+            None => None,
+        };
         let cell_starts: Vec<u32> = (0..=cells).map(|_| r.u32()).collect();
         if cell_starts.last().copied() != Some(count as u32)
             || cell_starts.windows(2).any(|w| w[0] > w[1])
@@ -243,6 +315,7 @@ impl MapDatabase {
             grid_origin: origin,
             grid_size: (nx, ny),
             cell_starts,
+            georef,
         })
     }
 }

@@ -7,14 +7,20 @@
 //! [`MapDatabase::candidates`] uses to fetch the landmarks a frame can see.
 //! [`matching::match_frame`] matches a frame's features to them.
 //!
-//! File format (little endian), version 1:
+//! File format (little endian), version 2:
 //!
 //! ```text
 //! "LDSTRMAP" | version u32 | detector u8 | family bytes u16 | reserved u8
 //! | world fingerprint u64 | landmarks u64 | cell size f64 | grid x0, y0 f64
-//! | nx, ny u32 | cell starts (nx*ny+1) u32 | landmarks (x, y, z f64,
+//! | nx, ny u32 | georef: local origin e, n f64 | template pixel f64
+//! | lowest, highest height f64 | CRS length u32 | CRS (UTF-8)
+//! | cell starts (nx*ny+1) u32 | landmarks (x, y, z f64,
 //! response f32) | descriptors (landmarks * family bytes) | CRC-32 u32 of all before
 //! ```
+//!
+//! Version 1 is the same without the georef block; it is still read (its
+//! [`MapDatabase::georef`] is `None`). The georef ([`MapGeoref`]) lets a map
+//! alone turn a fix into WGS 84 and pick a detection scale.
 //!
 //! The fingerprint ties a map to the world it was built from (CRC-32 of the
 //! template and height rasters): loading a map against another world, a
@@ -26,7 +32,7 @@ mod database;
 mod file;
 pub mod matching;
 
-pub use database::{Area, BuildOptions, Landmark, MapDatabase};
+pub use database::{Area, BuildOptions, Landmark, MapDatabase, MapGeoref};
 pub use file::MapFileError;
 pub use matching::{
     footprint, frame_correspondences, guided_radius, match_frame, match_frame_guided,

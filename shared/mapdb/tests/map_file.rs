@@ -42,6 +42,10 @@ fn round_trip_and_spatial_index() {
     assert_eq!(back.landmarks, map.landmarks);
     assert_eq!(back.descriptors, map.descriptors);
     assert_eq!(back.cell_starts, map.cell_starts);
+    // The map carries its world's geo-reference, so it alone can report WGS 84.
+    let georef = back.georef.clone().expect("a version 2 map has its georef");
+    assert_eq!(georef, lodestar_mapdb::MapGeoref::of(&world));
+    assert_eq!(georef.crs, "EPSG:32633");
     // The index returns exactly the landmarks inside a query box.
     let q = Area {
         x0: 300.0,
@@ -96,5 +100,28 @@ fn corrupt_truncated_foreign_and_mismatched_files_are_refused() {
         MapDatabase::load(&missing, None),
         Err(MapFileError::Io { .. })
     ));
+    let _ = std::fs::remove_file(&path);
+}
+
+#[test]
+fn version_1_files_still_load_without_a_georef() {
+    let world = small_world(14);
+    let map = map_of(&world);
+    let path = temp("v1");
+    map.save(&path).unwrap();
+    let v2 = std::fs::read(&path).unwrap();
+    // Version 1 is version 2 without the georef block (44 bytes and the CRS
+    // text) after the 68-byte header, with its own CRC.
+    let crs = map.georef.as_ref().unwrap().crs.len();
+    let mut v1 = v2[..68].to_vec();
+    v1[8..12].copy_from_slice(&1u32.to_le_bytes());
+    v1.extend_from_slice(&v2[68 + 44 + crs..v2.len() - 4]);
+    let crc = crc32fast::hash(&v1);
+    v1.extend_from_slice(&crc.to_le_bytes());
+    std::fs::write(&path, &v1).unwrap();
+    let back = MapDatabase::load(&path, Some(world_fingerprint(&world))).unwrap();
+    assert_eq!(back.georef, None);
+    assert_eq!(back.landmarks, map.landmarks);
+    assert_eq!(back.descriptors, map.descriptors);
     let _ = std::fs::remove_file(&path);
 }
