@@ -69,7 +69,7 @@ fn hamming_rows(q: &[u64], train: &[u64], out: &mut [u32]) {
     hamming_row(q, train, out)
 }
 
-#[inline]
+#[inline(always)]
 fn l2_squared(a: &[f32], b: &[f32]) -> f32 {
     // Eight partial sums, so the compiler can keep them in vector lanes.
     let mut acc = [0f32; 8];
@@ -80,6 +80,31 @@ fn l2_squared(a: &[f32], b: &[f32]) -> f32 {
         }
     }
     acc.iter().sum()
+}
+
+/// Squared L2 distances of `q` to every 128-float descriptor of `train`.
+#[inline(always)]
+fn l2_row(q: &[f32], train: &[f32], out: &mut [f32]) {
+    for (d, t) in out.iter_mut().zip(train.chunks_exact(128)) {
+        *d = l2_squared(q, t);
+    }
+}
+
+/// [`l2_row`] in AVX2 lanes with fused multiply-add, where the CPU has them.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn l2_row_avx2(q: &[f32], train: &[f32], out: &mut [f32]) {
+    l2_row(q, train, out)
+}
+
+fn l2_rows(q: &[f32], train: &[f32], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has AVX2 and FMA (checked just above).
+        unsafe { l2_row_avx2(q, train, out) };
+        return;
+    }
+    l2_row(q, train, out)
 }
 
 /// The two nearest of `candidates` (map indices) for each feature row in `rows`.
@@ -107,10 +132,11 @@ pub(crate) fn nearest(
             .flat_map(|&i| map.descriptors[i * bytes..(i + 1) * bytes].chunks_exact(4))
             .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
             .collect();
+        let mut distances = vec![0f32; candidates.len()];
         for (r, &f) in rows.iter().enumerate() {
-            let q = &frame[f * 128..(f + 1) * 128];
-            for (k, t) in train.chunks_exact(128).enumerate() {
-                visit(r, k, l2_squared(q, t));
+            l2_rows(&frame[f * 128..(f + 1) * 128], &train, &mut distances);
+            for (k, &d) in distances.iter().enumerate() {
+                visit(r, k, d);
             }
         }
     } else {

@@ -2,44 +2,56 @@
 //!
 //! The pipeline's features and ransac stages locate a frame with the
 //! filter's prediction at hand: a full pose (attitude too) whose covariance
-//! bounds where each landmark can appear. A single photo has less. This
-//! crate locates it with what a user can say about it:
+//! bounds where each landmark can appear. A single photo has less: at best
+//! a position prior `(x, y, z, sigma)`, and a camera that looks roughly
+//! down, its optical axis within [`LocateOptions::nadir_tolerance_deg`]
+//! (15) of the vertical, heading unknown. Without a prior, the whole map is
+//! searched. Both go coarse to fine in three steps:
 //!
-//! - **A position prior** `(x, y, z, sigma)`: the camera centre known to
-//!   `sigma` metres per axis, the attitude only roughly: the camera looks
-//!   down, its optical axis within [`LocateOptions::nadir_tolerance_deg`] of
-//!   the vertical, heading unknown. The footprint is then a square around the
-//!   prior that holds every ground point such a camera can see (the corner
-//!   rays tilted by the tolerance, from the prior's height plus 3 sigma above
-//!   the lowest landmark under it, grown by 3 sigma); the frame's features are
-//!   matched by brute force against the landmarks of that square (ORB and SIFT
-//!   descriptors are rotation invariant, so the unknown heading costs
-//!   nothing), P3P-RANSAC finds the pose (paper sec. 2), and the fix is
-//!   refused when it is not nadir within the tolerance or when its centre
-//!   contradicts the prior (a 99.9% chi-square test on
-//!   `(b - p)ᵀ (sigma² I + P_b)⁻¹ (b - p)`, the section 5 check with the
-//!   prior in place of the prediction).
-//! - **No prior**: the whole map is searched coarse to fine. Each feature's
-//!   nearest map descriptor (ratio test over the whole map) votes for the
-//!   ground cell of its landmark; true matches pile up under the camera and
-//!   false ones spread over the map. The strongest windows of one footprint's
-//!   size are then tried in turn as if they were a prior (brute-force
-//!   matching in the window, P3P-RANSAC, the nadir check, and more inliers
-//!   required than with a prior, because a wrong window has no prior to
-//!   contradict).
+//! 1. **Coarse matches.** The photo's strongest features
+//!    ([`LocateOptions::coarse_features`]) are matched by brute force
+//!    (module `brute`: Hamming with POPCNT, L2 in AVX2 lanes) against the
+//!    strongest landmarks of the ground the camera can see: with a prior, a
+//!    square around it that holds every ground point a camera there can see
+//!    (the corner rays tilted by the tolerance, from the prior's height plus
+//!    3 sigma above the lowest landmark under it, grown by 3 sigma); without
+//!    one, the whole map. ORB and SIFT descriptors are rotation invariant, so
+//!    the unknown heading costs nothing here. A loose ratio test (0.9) keeps
+//!    many false matches among the true ones.
+//! 2. **A vote over heading and position.** A nadir camera at heading `psi`,
+//!    `depth` metres above a landmark `X`, sees it at pixel `(u, v)` only
+//!    from the ground position
+//!    `X - depth (cos psi a + sin psi b, sin psi a - cos psi b)`, with
+//!    `(a, b) = K⁻¹ (u, v)` in the axes of `CameraPose::looking_down`. Each
+//!    match votes for that position at each of 72 headings on a grid of
+//!    24 photo pixels' ground size: the true matches agree on one heading and
+//!    position, the false ones scatter. A tilt within the tolerance moves
+//!    every vote alike and is absorbed by the position. With a prior, only
+//!    positions within 3 sigma (plus the tilt's reach) vote. The depth is the
+//!    prior's height over each landmark, or `altitude_agl`, or
+//!    [`LocateOptions::assumed_agl_m`] (1000 m).
+//! 3. **Pose.** For the strongest peaks in turn: P3P-RANSAC (paper sec. 2)
+//!    on the matches that voted for it (the peak's own nadir pose when RANSAC
+//!    finds none that is nadir within the tolerance: P3P on a near-planar
+//!    scene can prefer a mirrored pose); then two guided passes with that
+//!    pose as the prediction ([`lodestar_mapdb::match_frame_guided`], all
+//!    features, landmarks projected where the pose puts them and matched
+//!    within a radius of tens of pixels, then a few), each followed by
+//!    P3P-RANSAC and Levenberg-Marquardt refinement. The first peak whose
+//!    pose has enough inliers ([`PoseOptions::min_inliers`], 10; more,
+//!    [`LocateOptions::search_min_inliers`], without a prior) is nadir
+//!    within the tolerance, and, with a prior, does not contradict it (a
+//!    99.9% chi-square test on `(b - p)ᵀ (sigma² I + P_b)⁻¹ (b - p)`, the
+//!    section 5 check with the prior in place of the prediction) is the
+//!    answer.
 //!
-//! Either way the pose found is then used as a prediction for one guided
-//! pass ([`lodestar_mapdb::match_frame_guided`]): landmarks projected where
-//! the pose puts them and matched within a few pixels, which finds the
-//! matches the brute-force pass lost to the ratio test over a large area,
-//! and the final pose is refined over them. The covariance of the centre is
-//! the refinement's `σ² (JᵀJ)⁻¹` (sec. 2's least squares).
+//! The covariance of the centre is the refinement's `σ² (JᵀJ)⁻¹` (sec. 2's
+//! least squares), optimistic by the factor the README measures for fixes
+//! (keypoint shifts correlated across a frame).
 //!
-//! The height above ground sets the detection scale: a frame finer than the
-//! template is detected at the template's resolution (as the features stage
-//! does, [`lodestar_features::Detector::detect_scaled`]). It comes from the
-//! prior's height over the landmarks under it, or from `altitude_agl`, or,
-//! with neither, [`LocateOptions::assumed_agl_m`].
+//! The height above ground also sets the detection scale: a photo finer than
+//! the template is detected at the template's resolution, as the features
+//! stage does ([`lodestar_features::Detector::detect_scaled`]).
 #![deny(missing_docs)]
 
 mod brute;
@@ -317,8 +329,7 @@ impl<'m> Locator<'m> {
             });
         }
         if let Some(p) = prior {
-            if !p.position.iter().all(|v| v.is_finite()) || !(p.sigma.is_finite() && p.sigma > 0.0)
-            {
+            if !(p.position.iter().all(|v| v.is_finite()) && p.sigma.is_finite() && p.sigma > 0.0) {
                 return Err(LocateError::InvalidInput {
                     what: "prior",
                     reason: format!(
@@ -610,17 +621,19 @@ impl<'m> Locator<'m> {
                 centre.1
             );
             let limit = self.options.nadir_tolerance_deg.to_radians();
+            let mut ransac_note = String::new();
             let seed = match estimate_pose(camera, &pixels, &points, &options, None) {
                 Ok(fix) if off_nadir(&fix.pose) <= limit => Some(fix),
                 Ok(fix) => {
-                    failures.push(format!(
-                        "{what}: P3P-RANSAC's pose looks {:.1} degrees off nadir",
+                    ransac_note = format!(
+                        "P3P-RANSAC on its {} matches looks {:.1} degrees off nadir, ",
+                        pixels.len(),
                         off_nadir(&fix.pose).to_degrees()
-                    ));
+                    );
                     None
                 }
                 Err(e) => {
-                    failures.push(format!("{what}: {} matches, {e}", pixels.len()));
+                    ransac_note = format!("{} matches ({e}), ", pixels.len());
                     None
                 }
             };
@@ -653,13 +666,13 @@ impl<'m> Locator<'m> {
             let mut location = match self.guided(features, size, seed, pixels.len()) {
                 Ok(l) => l,
                 Err(e) => {
-                    failures.push(format!("{what}: {e}"));
+                    failures.push(format!("{what}: {ransac_note}{e}"));
                     continue;
                 }
             };
             if location.inliers < options.min_inliers {
                 failures.push(format!(
-                    "{what}: {} inliers, {} required",
+                    "{what}: {ransac_note}guided matching {} inliers, {} required",
                     location.inliers, options.min_inliers
                 ));
                 continue;
@@ -669,7 +682,7 @@ impl<'m> Locator<'m> {
                     self.prior_distance(&location.pose.centre, &location.centre_covariance, prior);
                 if m2 > threshold {
                     failures.push(format!(
-                        "{what}: the pose found is {:.0} m from the prior (Mahalanobis² {m2:.1} over the {threshold:.1} gate)",
+                        "{what}: {ransac_note}the pose found is {:.0} m from the prior (Mahalanobis² {m2:.1} over the {threshold:.1} gate)",
                         (location.pose.centre - prior.position).norm()
                     ));
                     continue;
