@@ -230,9 +230,9 @@ fn assert_default_accuracy(k: usize, c: &Checked) {
 
 /// Photos of the default world located with a position prior 30 m off
 /// per axis (sigma 50 m), heading unknown, tilt up to a few degrees: at
-/// least 11 of 12 located (12 measured; a photo of weak texture may be
+/// least 11 of 12 located (11 measured: the twelfth, over weak texture, is
 /// refused), each within [`assert_default_accuracy`], median error under
-/// 10 m (6.2 m measured).
+/// 10 m (7.7 m measured).
 #[test]
 fn default_world_photos_with_a_prior() {
     let (world_dir, map) = default_world();
@@ -304,7 +304,7 @@ fn default_world_photos_with_a_prior() {
 
 /// Photos of the default world located without a prior, by the whole-map
 /// search, with `--altitude-agl` and without it (the 1000 m assumed): at
-/// least 3 of 4 located (measured: 7 of 8 over a longer run), each within
+/// least 3 of 4 located (4 measured; 7 of 8 over a longer run), each within
 /// [`assert_default_accuracy`] (the final pose comes from the same guided
 /// passes as with a prior).
 #[test]
@@ -359,6 +359,7 @@ fn default_world_photos_without_a_prior() {
 /// 2016-06-08, photos from 2016-05-29), 5000 m up over the cloud-free west
 /// half, with a prior 100 m off (sigma 150 m) and without a prior.
 ///
+/// Measured 17.5 to 22.3 m and at most 0.08 degree, with and without a prior.
 /// Tolerance 60 m: the camera-side image is shifted about 20 m against the
 /// map side (the data README: 6.5 m east, 19.5 m north), and at 5000 m,
 /// 9 m per pixel, the SIFT fixes of `shared/mapdb/tests/sentinel2.rs` have
