@@ -355,6 +355,116 @@ fn default_world_photos_without_a_prior() {
     assert!(located >= 3, "{located} of 4 located");
 }
 
+/// `frame` (pinhole `CAMERA`) as the lens of `calibration` would have seen
+/// it: each distorted pixel takes the pinhole pixel OpenCV's
+/// `undistortPoints` maps it to (bilinear).
+fn distort(frame: &[u8], calibration: &CameraCalibration) -> Vec<u8> {
+    use opencv::core::{Mat, Point2f, Vector};
+    let (w, h) = SIZE;
+    let pixels: Vector<Point2f> = (0..h)
+        .flat_map(|v| (0..w).map(move |u| Point2f::new(u as f32, v as f32)))
+        .collect();
+    let mut pinhole: Vector<Point2f> = Vector::new();
+    let k = calibration.camera_matrix().unwrap();
+    let d = Mat::from_slice(&calibration.distortion).unwrap();
+    opencv::calib3d::undistort_points(&pixels, &mut pinhole, &k, &d, &Mat::default(), &k).unwrap();
+    let xs: Vec<f32> = pinhole.iter().map(|p| p.x).collect();
+    let ys: Vec<f32> = pinhole.iter().map(|p| p.y).collect();
+    let map_x = Mat::new_rows_cols_with_data(h as i32, w as i32, &xs).unwrap();
+    let map_y = Mat::new_rows_cols_with_data(h as i32, w as i32, &ys).unwrap();
+    let src = Mat::new_rows_cols_with_data(h as i32, w as i32, frame).unwrap();
+    let mut out = Mat::default();
+    opencv::imgproc::remap(
+        &src,
+        &mut out,
+        &map_x,
+        &map_y,
+        opencv::imgproc::INTER_LINEAR,
+        opencv::core::BORDER_CONSTANT,
+        opencv::core::Scalar::all(0.0),
+    )
+    .unwrap();
+    opencv::prelude::MatTraitConstManual::data_bytes(&out)
+        .unwrap()
+        .to_vec()
+}
+
+/// A photo through a lens with barrel distortion (k1 = -0.2, k2 = 0.05:
+/// 40 px at the corners), located with that `camera.yaml`: undistorted
+/// first, it is located within the tolerances of a pinhole photo (15 m,
+/// 1 degree: the frame is a well-textured one, over 100 inliers as a
+/// pinhole photo) and with at least 80% of the pinhole photo's inliers
+/// (measured: 3.9 m, 0.12 degree, 124 inliers against the pinhole photo's
+/// 6.5 m, 136). The same photo taken for a pinhole one is refused or
+/// located more than 15 m off (measured: 34.4 m, the inner image's inliers
+/// pulling the pose), so the test sees the undistortion.
+#[test]
+fn distorted_photo_is_undistorted_first() {
+    let (world_dir, map) = default_world();
+    let world = World::load(&world_dir).unwrap();
+    let geo = world.geo_frame().unwrap();
+    let dir = scratch("distorted");
+    let renderer = FrameRenderer::new(&world, CAMERA, SIZE.0, SIZE.1);
+    let mut frame = vec![0u8; SIZE.0 * SIZE.1];
+    // Photo 2 of the prior test: well textured.
+    let truth = default_poses(&world, 12, "locate_prior")[2];
+    renderer.render(&truth, &mut frame).unwrap();
+    let lens = CameraCalibration {
+        distortion: [-0.2, 0.05, 0.0, 0.0, 0.0],
+        ..CameraCalibration::pinhole(SIZE.0 as u32, SIZE.1 as u32, CAMERA)
+    };
+    let (pinhole_png, distorted_png) = (dir.join("pinhole.png"), dir.join("distorted.png"));
+    write_png(&pinhole_png, &frame, SIZE);
+    write_png(&distorted_png, &distort(&frame, &lens), SIZE);
+    let (pinhole_yaml, lens_yaml) = (camera_yaml(&dir), dir.join("lens.yaml"));
+    lens.write(&lens_yaml).unwrap();
+    let prior = format!(
+        "{},{},{},50",
+        truth.centre.x + 20.0,
+        truth.centre.y - 20.0,
+        truth.centre.z + 10.0
+    );
+    let reference = locate(&map, &pinhole_yaml, &pinhole_png, &["--prior", &prior]);
+    let through_lens = locate(&map, &lens_yaml, &distorted_png, &["--prior", &prior]);
+    let (r, l) = (
+        check(&reference, &truth, &geo),
+        check(&through_lens, &truth, &geo),
+    );
+    println!(
+        "pinhole: {:.1} m, {:.2} deg, {} inliers; through the lens: {:.1} m, {:.2} deg, {} inliers",
+        r.centre_m, r.angle_deg, r.inliers, l.centre_m, l.angle_deg, l.inliers
+    );
+    assert!(
+        r.inliers > 100,
+        "the reference photo is a well-textured one"
+    );
+    assert!(l.centre_m < 15.0 && l.angle_deg < 1.0);
+    assert!(l.inliers as f64 >= 0.8 * r.inliers as f64);
+    let naive = lodestar(&[
+        "locate",
+        "--map",
+        map.to_str().unwrap(),
+        "--camera",
+        pinhole_yaml.to_str().unwrap(),
+        distorted_png.to_str().unwrap(),
+        "--prior",
+        &prior,
+    ]);
+    if naive.status.success() {
+        let answer: Value = serde_json::from_slice(&naive.stdout).unwrap();
+        let n = check(&answer, &truth, &geo);
+        println!(
+            "the distorted photo taken for a pinhole one: {:.1} m, {:.2} deg, {} inliers, rms {} px",
+            n.centre_m, n.angle_deg, n.inliers, answer["rms_px"]
+        );
+        assert!(
+            n.centre_m > 15.0,
+            "{:.1} m without undistortion",
+            n.centre_m
+        );
+    }
+}
+
 /// The Sentinel-2 world of `data/sentinel2-brandenburg/` (map from
 /// 2016-06-08, photos from 2016-05-29), 5000 m up over the cloud-free west
 /// half, with a prior 100 m off (sigma 150 m) and without a prior.
