@@ -652,6 +652,48 @@ fn bad_inputs_are_named_and_exit_1() {
     ]);
     assert!(e.contains("no landmarks in the footprint"), "{e}");
 
+    // A map of format 1 does not carry its world's CRS: named, and located
+    // with --world. (Format 1 is format 2 without the georef block, 44
+    // bytes and the CRS text after the 64-byte header, with its own CRC.)
+    let v2 = std::fs::read(&map).unwrap();
+    let crs_len = u32::from_le_bytes(v2[64 + 40..64 + 44].try_into().unwrap()) as usize;
+    let mut v1 = v2[..64].to_vec();
+    v1[8..12].copy_from_slice(&1u32.to_le_bytes());
+    v1.extend_from_slice(&v2[64 + 44 + crs_len..v2.len() - 4]);
+    let crc = crc32fast::hash(&v1);
+    v1.extend_from_slice(&crc.to_le_bytes());
+    let old = dir.join("old.ldmap");
+    std::fs::write(&old, &v1).unwrap();
+    let prior = format!(
+        "{},{},{},50",
+        truth.centre.x, truth.centre.y, truth.centre.z
+    );
+    let e = fails(&[
+        "--map",
+        &s(&old),
+        "--camera",
+        &camera_s,
+        &image_s,
+        "--prior",
+        &prior,
+    ]);
+    assert!(
+        e.contains("old.ldmap is of format version 1") && e.contains("--world"),
+        "{e}"
+    );
+    let with_world = locate(
+        &old,
+        &camera,
+        &image,
+        &["--prior", &prior, "--world", &s(&world_dir)],
+    );
+    let c = check(&with_world, &truth, &world.geo_frame().unwrap());
+    assert!(
+        c.centre_m < 4.0 * c.sigma_max_m + 3.0,
+        "{:.1} m",
+        c.centre_m
+    );
+
     // A photo of ground the map does not have: a prior there, 3 km from the
     // truth, is refused rather than answered with a wrong place.
     let far = truth.centre + Vector3::new(0.0, 3000.0, 0.0);

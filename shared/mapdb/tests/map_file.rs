@@ -111,16 +111,17 @@ fn version_1_files_still_load_without_a_georef() {
     map.save(&path).unwrap();
     let v2 = std::fs::read(&path).unwrap();
     // Version 1 is version 2 without the georef block (44 bytes and the CRS
-    // text) after the 68-byte header, with its own CRC.
+    // text) after the 64-byte header, with its own CRC.
     let crs = map.georef.as_ref().unwrap().crs.len();
-    let mut v1 = v2[..68].to_vec();
+    let mut v1 = v2[..64].to_vec();
     v1[8..12].copy_from_slice(&1u32.to_le_bytes());
-    v1.extend_from_slice(&v2[68 + 44 + crs..v2.len() - 4]);
+    v1.extend_from_slice(&v2[64 + 44 + crs..v2.len() - 4]);
     let crc = crc32fast::hash(&v1);
     v1.extend_from_slice(&crc.to_le_bytes());
     std::fs::write(&path, &v1).unwrap();
     let back = MapDatabase::load(&path, Some(world_fingerprint(&world))).unwrap();
     assert_eq!(back.georef, None);
+    assert_eq!(back.cell_starts, map.cell_starts);
     assert_eq!(back.landmarks, map.landmarks);
     assert_eq!(back.descriptors, map.descriptors);
     let _ = std::fs::remove_file(&path);
