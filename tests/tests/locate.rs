@@ -465,6 +465,50 @@ fn distorted_photo_is_undistorted_first() {
     }
 }
 
+/// The same well-textured photo as a colour JPEG (quality 95) and as a gray
+/// TIFF: both read (OpenCV converts colour to gray) and located within the
+/// tolerances of a well-textured photo (15 m, 1 degree, over 50 inliers;
+/// measured 11.0 and 10.8 m, 136 and 145 inliers: JPEG's 8x8 blocks move
+/// ORB corners by a fraction of a pixel).
+#[test]
+fn colour_jpeg_and_tiff_photos() {
+    use opencv::core::{Mat, Vector};
+    let (world_dir, map) = default_world();
+    let world = World::load(&world_dir).unwrap();
+    let geo = world.geo_frame().unwrap();
+    let dir = scratch("formats");
+    let camera = camera_yaml(&dir);
+    let renderer = FrameRenderer::new(&world, CAMERA, SIZE.0, SIZE.1);
+    let mut frame = vec![0u8; SIZE.0 * SIZE.1];
+    let truth = default_poses(&world, 12, "locate_prior")[2];
+    renderer.render(&truth, &mut frame).unwrap();
+    let gray = Mat::new_rows_cols_with_data(SIZE.1 as i32, SIZE.0 as i32, &frame).unwrap();
+    let mut colour = Mat::default();
+    opencv::imgproc::cvt_color_def(&gray, &mut colour, opencv::imgproc::COLOR_GRAY2BGR).unwrap();
+    let (jpeg, tiff) = (dir.join("photo.jpg"), dir.join("photo.tif"));
+    let quality = Vector::from_slice(&[opencv::imgcodecs::IMWRITE_JPEG_QUALITY, 95]);
+    assert!(opencv::imgcodecs::imwrite(jpeg.to_str().unwrap(), &colour, &quality).unwrap());
+    assert!(opencv::imgcodecs::imwrite(tiff.to_str().unwrap(), &gray, &Vector::new()).unwrap());
+    let prior = format!(
+        "{},{},{},50",
+        truth.centre.x - 25.0,
+        truth.centre.y + 10.0,
+        truth.centre.z - 15.0
+    );
+    for image in [&jpeg, &tiff] {
+        let answer = locate(&map, &camera, image, &["--prior", &prior]);
+        let c = check(&answer, &truth, &geo);
+        println!(
+            "{}: {:.1} m, {:.2} deg, {} inliers",
+            image.display(),
+            c.centre_m,
+            c.angle_deg,
+            c.inliers
+        );
+        assert!(c.centre_m < 15.0 && c.angle_deg < 1.0 && c.inliers > 50);
+    }
+}
+
 /// The Sentinel-2 world of `data/sentinel2-brandenburg/` (map from
 /// 2016-06-08, photos from 2016-05-29), 5000 m up over the cloud-free west
 /// half, with a prior 100 m off (sigma 150 m) and without a prior.
