@@ -183,3 +183,113 @@ pub(crate) fn strongest(features: &Features, n: usize) -> Vec<usize> {
     rows.truncate(n);
     rows
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lodestar_features::{match_descriptors, DetectorKind, MatchOptions};
+    use lodestar_mapdb::Landmark;
+    use nalgebra::{Vector2, Vector3};
+    use opencv::core::{Mat, Scalar};
+
+    /// A map and a photo's features with pseudo-random descriptors of `kind`.
+    fn problem(kind: DetectorKind, landmarks: usize, features: usize) -> (MapDatabase, Features) {
+        let family = kind.family();
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let mut descriptor = || -> Vec<u8> {
+            match family {
+                // SIFT values are floats in 0..255.
+                DescriptorFamily::Sift => (0..128)
+                    .flat_map(|_| ((next() % 256) as f32).to_le_bytes())
+                    .collect(),
+                _ => (0..family.bytes()).map(|_| next() as u8).collect(),
+            }
+        };
+        let map_descriptors: Vec<u8> = (0..landmarks).flat_map(|_| descriptor()).collect();
+        let frame: Vec<u8> = (0..features).flat_map(|_| descriptor()).collect();
+        let mut mat = Mat::new_rows_cols_with_default(
+            features as i32,
+            family.columns(),
+            family.mat_type(),
+            Scalar::all(0.0),
+        )
+        .unwrap();
+        mat.data_bytes_mut().unwrap().copy_from_slice(&frame);
+        let map = MapDatabase {
+            detector: kind,
+            world_fingerprint: 0,
+            landmarks: vec![
+                Landmark {
+                    position: Vector3::zeros(),
+                    response: 1.0,
+                };
+                landmarks
+            ],
+            descriptors: map_descriptors,
+            cell_size: 100.0,
+            grid_origin: (0.0, 0.0),
+            grid_size: (1, 1),
+            cell_starts: vec![0, landmarks as u32],
+            georef: None,
+        };
+        let features = Features {
+            points: vec![Vector2::zeros(); features],
+            responses: (0..features).map(|i| i as f32).collect(),
+            descriptors: mat,
+            family,
+        };
+        (map, features)
+    }
+
+    #[test]
+    fn nearest_agrees_with_opencv_bfmatcher() {
+        for kind in [DetectorKind::Orb, DetectorKind::Akaze, DetectorKind::Sift] {
+            let (map, features) = problem(kind, 300, 40);
+            let all: Vec<usize> = (0..map.landmarks.len()).collect();
+            let rows: Vec<usize> = (0..features.len()).collect();
+            let ours = nearest(&map, &features, &rows, &all).unwrap();
+            let train = map.descriptor_mat(&all).unwrap();
+            // Ratio 1.01: every feature's nearest, as OpenCV's knnMatch gives it.
+            let theirs = match_descriptors(
+                &features.descriptors,
+                features.family,
+                &train,
+                map.family(),
+                &MatchOptions {
+                    ratio: 1.01,
+                    mutual: false,
+                },
+            )
+            .unwrap();
+            assert_eq!(ours.len(), theirs.len(), "{kind:?}");
+            for (o, t) in ours.iter().zip(&theirs) {
+                assert_eq!(o.feature, t.query);
+                // OpenCV accumulates SIFT's L2 in another order: 1e-4 relative.
+                assert!(
+                    (o.d1 - t.distance).abs() <= 1e-4 * t.distance.max(1.0),
+                    "{kind:?}: {} against {}",
+                    o.d1,
+                    t.distance
+                );
+                assert!((o.ratio() - t.ratio).abs() <= 1e-4, "{kind:?}");
+                // Ties aside, the same landmark.
+                if o.d1 < o.d2 {
+                    assert_eq!(o.landmark, t.train, "{kind:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn strongest_takes_the_highest_responses() {
+        let (_, features) = problem(DetectorKind::Orb, 3, 10);
+        assert_eq!(strongest(&features, 3), vec![9, 8, 7]);
+        assert_eq!(strongest(&features, 50).len(), 10);
+    }
+}

@@ -550,8 +550,7 @@ impl<'m> Locator<'m> {
             if t <= 0.0 {
                 return None;
             }
-            let (c, s) = trig[k % HEADINGS];
-            let p = (x - t * (c * a + s * b), y - t * (s * a - c * b));
+            let p = nadir_position((a, b), t, (x, y), trig[k % HEADINGS]);
             match limit {
                 Some((centre, r)) if (p.0 - centre.x).hypot(p.1 - centre.y) > r => None,
                 _ => Some(p),
@@ -866,9 +865,60 @@ enum CameraHeight {
     AboveLandmarks,
 }
 
+/// Where a nadir camera must be to see a landmark at ground `(x, y)`,
+/// `depth` metres below it, on the normalised ray `(a, b) = K⁻¹ (u, v)`, at
+/// a heading with cosine and sine `(c, s)`: `CameraPose::looking_down`'s
+/// axes turn the ray into the world direction `(c a + s b, s a - c b, -1)`.
+#[inline]
+fn nadir_position(
+    ray: (f64, f64),
+    depth: f64,
+    landmark: (f64, f64),
+    (c, s): (f64, f64),
+) -> (f64, f64) {
+    let (a, b) = ray;
+    (
+        landmark.0 - depth * (c * a + s * b),
+        landmark.1 - depth * (s * a - c * b),
+    )
+}
+
 /// Angle of the optical axis from straight down, rad.
 pub fn off_nadir(pose: &CameraPose) -> f64 {
     // The optical axis in the world frame is Aᵀ e_z; down is -e_z.
     let axis = pose.rotation.transpose() * Vector3::z();
     (-axis.z).clamp(-1.0, 1.0).acos()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_vote_inverts_a_nadir_camera() {
+        // A nadir camera at a heading sees a landmark at a pixel; the vote
+        // for that pixel, landmark and heading is the camera's position.
+        let camera = PinholeCamera::new(554.0, 550.0, 320.0, 240.0);
+        for (heading, landmark) in [
+            (0.0, Vector3::new(130.0, -40.0, 80.0)),
+            (0.7, Vector3::new(-60.0, 210.0, 120.0)),
+            (-2.4, Vector3::new(300.0, 250.0, 30.0)),
+        ] {
+            let pose = CameraPose::looking_down(Vector3::new(100.0, 50.0, 1100.0), heading);
+            let c = camera.project(&pose, &landmark).unwrap();
+            let ray = ((c.x - camera.cx) / camera.fx, (c.y - camera.cy) / camera.fy);
+            let (x, y) = nadir_position(
+                ray,
+                pose.centre.z - landmark.z,
+                (landmark.x, landmark.y),
+                (heading.cos(), heading.sin()),
+            );
+            // Exact up to rounding.
+            assert!(
+                (x - 100.0).abs() < 1e-9 && (y - 50.0).abs() < 1e-9,
+                "({x}, {y})"
+            );
+            assert!(off_nadir(&pose) < 1e-12);
+        }
+    }
 }
