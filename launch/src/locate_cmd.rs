@@ -36,7 +36,7 @@ pub struct LocateArgs {
     #[arg(long)]
     prior: Option<String>,
     /// Height of the camera above the ground, m (sets the detection scale
-    /// and, without a prior, the search window).
+    /// and the vote grid; without a prior, 1000 m is assumed otherwise).
     #[arg(long)]
     altitude_agl: Option<f64>,
     /// The map's world folder: checked against the map, and the source of
