@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use lodestar_geometry::{CameraPose, PinholeCamera};
@@ -44,9 +44,22 @@ enum WorldCommand {
         /// The camera-side orthophoto.
         #[arg(long)]
         camera: PathBuf,
-        /// Flat terrain at this height, m (when there is no height model).
-        #[arg(long, default_value_t = 0.0)]
-        flat_height: f64,
+        /// Height model (any CRS and resolution GDAL reads, heights in
+        /// metres), warped bilinearly onto the orthophotos' grid.
+        #[arg(
+            long,
+            conflicts_with = "flat_height",
+            required_unless_present = "flat_height"
+        )]
+        dem: Option<PathBuf>,
+        /// Flat terrain at this height, m (instead of a height model).
+        #[arg(long)]
+        flat_height: Option<f64>,
+        /// Measure the camera side's shift against the template (phase
+        /// correlation over cloud-free windows) and resample the camera side
+        /// onto the template's pixels.
+        #[arg(long)]
+        coregister: bool,
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
@@ -125,26 +138,23 @@ pub fn run(args: &WorldArgs) -> Result<()> {
         WorldCommand::Import {
             template,
             camera,
+            dem,
             flat_height,
+            coregister,
             out,
         } => {
-            let t = read_geotiff::<f32>(template)?;
-            let c = read_geotiff::<f32>(camera)?;
-            let description = format!(
-                "imported: {} (map), {} (camera), flat at {flat_height} m",
-                template.display(),
-                camera.display()
-            );
-            let world = World::from_orthophotos(&t, &c, *flat_height, &description)?;
-            world
-                .save(out)
-                .with_context(|| format!("writing the world to {}", out.display()))?;
-            let (x0, y0, x1, y1) = world.local_extent();
-            eprintln!(
-                "wrote {} (local extent {x0:.0},{y0:.0} to {x1:.0},{y1:.0} m)",
-                out.display()
-            );
-            Ok(())
+            let terrain = match (dem, flat_height) {
+                (Some(path), None) => Terrain::Dem(path.clone()),
+                (None, Some(h)) => Terrain::Flat(*h),
+                _ => bail!("world import: give exactly one of --dem DEM.tif and --flat-height H"),
+            };
+            import_world(&ImportSpec {
+                template: template.clone(),
+                camera: camera.clone(),
+                terrain,
+                coregister: *coregister,
+                out: out.clone(),
+            })
         }
         WorldCommand::Preview {
             world,
@@ -215,4 +225,112 @@ pub fn ensure_default_world(dir: &std::path::Path) -> Result<()> {
             extent: None,
         },
     })
+}
+
+/// The terrain of an imported world.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Terrain {
+    /// A height model file (any CRS GDAL reads).
+    Dem(PathBuf),
+    /// Flat at this height, m.
+    Flat(f64),
+}
+
+/// What `lodestar world import` makes a world from.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ImportSpec {
+    /// Map-side orthophoto.
+    pub template: PathBuf,
+    /// Camera-side orthophoto.
+    pub camera: PathBuf,
+    /// Height model or flat height.
+    pub terrain: Terrain,
+    /// Co-register the camera side onto the template first.
+    pub coregister: bool,
+    /// Output folder.
+    pub out: PathBuf,
+}
+
+/// `lodestar world import`: reads the orthophotos, co-registers them if
+/// asked (printing the shift), warps the height model onto their grid
+/// (reporting filled holes), and writes the world.
+pub fn import_world(spec: &ImportSpec) -> Result<()> {
+    let t = read_geotiff::<f32>(&spec.template)?;
+    let mut c = read_geotiff::<f32>(&spec.camera)?;
+    let mut description = format!(
+        "imported: {} (map), {} (camera)",
+        spec.template.display(),
+        spec.camera.display()
+    );
+    if spec.coregister {
+        let shift = lodestar_world::coregister::measure_shift(&t, &c).with_context(|| {
+            format!(
+                "co-registering {} onto {}",
+                spec.camera.display(),
+                spec.template.display()
+            )
+        })?;
+        let (lo, hi) = shift.windows.iter().fold(
+            ((f64::MAX, f64::MAX), (f64::MIN, f64::MIN)),
+            |(lo, hi), w| {
+                (
+                    (lo.0.min(w.shift.0), lo.1.min(w.shift.1)),
+                    (hi.0.max(w.shift.0), hi.1.max(w.shift.1)),
+                )
+            },
+        );
+        let (dx, dy) = shift.shift;
+        eprintln!(
+            "co-registration: the camera side is shifted by ({dx:+.2}, {dy:+.2}) px (col, row) against the template, \
+             median of {} cloud-free {w} px windows (col {:+.2} to {:+.2}, row {:+.2} to {:+.2}); resampled onto the template's pixels",
+            shift.windows.len(),
+            lo.0,
+            hi.0,
+            lo.1,
+            hi.1,
+            w = lodestar_world::coregister::WINDOW,
+        );
+        c = lodestar_world::coregister::apply_shift(&c, shift.shift);
+        description += &format!(", camera side co-registered by ({dx:+.2}, {dy:+.2}) px");
+    }
+    let world = match &spec.terrain {
+        Terrain::Flat(h) => {
+            description += &format!(", flat at {h} m");
+            World::from_orthophotos(&t, &c, *h, &description)?
+        }
+        Terrain::Dem(path) => {
+            let origin = World::orthophoto_origin(&t);
+            let imported = lodestar_world::dem::import_dem(path, &t, origin)?;
+            for hole in &imported.filled {
+                eprintln!(
+                    "height model {}: filled a no-data hole of {} posts around local x {:.0} m, y {:.0} m by interpolation",
+                    path.display(),
+                    hole.posts,
+                    hole.local.0,
+                    hole.local.1
+                );
+            }
+            eprintln!(
+                "height model {}: {:.1} x {:.1} m posts, warped (bilinear) onto {:.0} m posts in {}",
+                path.display(),
+                imported.source_spacing_m.0,
+                imported.source_spacing_m.1,
+                imported.dem.geo.pixel,
+                lodestar_world::geo::crs_label(&t.crs_wkt)
+            );
+            description += &format!(", heights from {}", path.display());
+            World::from_orthophotos_and_dem(&t, &c, imported.dem, &description)?
+        }
+    };
+    world
+        .save(&spec.out)
+        .with_context(|| format!("writing the world to {}", spec.out.display()))?;
+    let (x0, y0, x1, y1) = world.local_extent();
+    let (lo, hi) = world.height_range();
+    eprintln!(
+        "wrote {} (local extent {x0:.0},{y0:.0} to {x1:.0},{y1:.0} m, heights {lo:.0} to {hi:.0} m, CRS {})",
+        spec.out.display(),
+        world.manifest.crs
+    );
+    Ok(())
 }

@@ -7,10 +7,15 @@
 //! frame (x east, y north, metres) is the CRS shifted by a local origin
 //! stored beside the rasters in `world.json`.
 //!
+//! [`dem::import_dem`] warps a user's height model (any CRS) onto the
+//! orthophotos' grid; [`coregister`] aligns the camera side to the template.
+//!
 //! [`World::load`] reads GeoTIFFs through GDAL, so users can bring their own;
 //! [`generate::generate_world`] makes the default world from a seed.
 #![deny(missing_docs)]
 
+pub mod coregister;
+pub mod dem;
 pub mod generate;
 pub mod geo;
 mod io;

@@ -238,6 +238,38 @@ impl World {
         height: f64,
         description: &str,
     ) -> Result<Self, WorldError> {
+        // Flat height model at 10 pixels per post, one post beyond every edge.
+        let post = template.geo.pixel * 10.0;
+        let (w, h) = (template.width / 10 + 3, template.height / 10 + 3);
+        let dem = Raster {
+            width: w,
+            height: h,
+            data: vec![height as f32; w * h],
+            geo: crate::raster::GeoTransform {
+                origin_e: template.geo.origin_e - post,
+                origin_n: template.geo.origin_n + post,
+                pixel: post,
+            },
+            crs_wkt: template.crs_wkt.clone(),
+        };
+        Self::from_orthophotos_and_dem(template, camera, dem, description)
+    }
+
+    /// The local origin [`World::from_orthophotos`] gives a world over
+    /// `template`: its south-west corner.
+    pub fn orthophoto_origin(template: &Raster<f32>) -> [f64; 2] {
+        let south = template.geo.origin_n - template.height as f64 * template.geo.pixel;
+        [template.geo.origin_e, south]
+    }
+
+    /// As [`World::from_orthophotos`], over a height model already on the
+    /// orthophotos' CRS and covering them (see [`crate::dem::import_dem`]).
+    pub fn from_orthophotos_and_dem(
+        template: &Raster<f32>,
+        camera: &Raster<f32>,
+        dem: Raster<f32>,
+        description: &str,
+    ) -> Result<Self, WorldError> {
         if template.geo != camera.geo
             || template.width != camera.width
             || template.height != camera.height
@@ -305,26 +337,11 @@ impl World {
                 crs_wkt: r.crs_wkt.clone(),
             }
         };
-        // Flat height model at 10 pixels per post, one post beyond every edge.
-        let post = template.geo.pixel * 10.0;
-        let (w, h) = (template.width / 10 + 3, template.height / 10 + 3);
-        let dem = Raster {
-            width: w,
-            height: h,
-            data: vec![height as f32; w * h],
-            geo: crate::raster::GeoTransform {
-                origin_e: template.geo.origin_e - post,
-                origin_n: template.geo.origin_n + post,
-                pixel: post,
-            },
-            crs_wkt: template.crs_wkt.clone(),
-        };
-        let south = template.geo.origin_n - template.height as f64 * template.geo.pixel;
-        Ok(Self {
+        let world = Self {
             manifest: WorldManifest {
                 version: 1,
                 crs: crate::geo::crs_label(&template.crs_wkt),
-                local_origin: [template.geo.origin_e, south],
+                local_origin: Self::orthophoto_origin(template),
                 dem: "dem.tif".into(),
                 template: "template.tif".into(),
                 camera: "camera.tif".into(),
@@ -334,7 +351,9 @@ impl World {
             dem,
             template: stretch(template),
             camera: stretch(camera),
-        })
+        };
+        world.check_extents()?;
+        Ok(world)
     }
 
     /// Writes the rasters and `world.json` into `dir`.
