@@ -1,16 +1,17 @@
 //! Real imagery: a pass across the Sentinel-2 area north-west of Berlin.
 //! The map comes from the 2016-06-08 image; the camera sees the ground as it
 //! looked on 2016-05-29 (crops changed, clouds over the east half, a no-data
-//! wedge in the west), over flat terrain at the area's height. The data live
-//! beside the checkout in `../shared/data/sentinel2-brandenburg/`; without
-//! them the test says so and passes.
+//! wedge in the west), over flat terrain at the area's height. The images
+//! ship with the repository in `data/sentinel2-brandenburg/` (with their
+//! attribution README).
 //!
 //! Held at what was measured (2026-12-13, SIFT map at 200 features per km²,
 //! 30 frames 5000 m up, 9 m per pixel, both images stretched to 8 bits with
-//! clouds left out of the percentiles): 30 of 30 frames gave a fix within
-//! 100 m (11 ground pixels), median error 22.8 m (2.5 px; at this altitude
-//! 0.25 degree of tilt error is 22 m). The test requires 28 of 30 and a
-//! median under 30 m. ORB over the same pass: 28 of 30, median 26.4 m.
+//! clouds left out of the percentiles, camera side as given): 30 of 30
+//! frames gave a fix within 100 m (11 ground pixels), median error 22.8 m
+//! (2.5 px; at this altitude 0.25 degree of tilt error is 22 m). The test
+//! requires 28 of 30 and a median under 30 m. ORB over the same pass: 28 of
+//! 30, median 26.4 m.
 
 use std::path::PathBuf;
 
@@ -25,20 +26,13 @@ use lodestar_world::{read_geotiff, World};
 use nalgebra::{Matrix3, Vector3};
 
 fn data_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/sentinel2-brandenburg")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../data/sentinel2-brandenburg")
 }
 
 #[test]
 fn a_pass_across_the_sentinel2_area() {
     let dir = data_dir();
     let (ref_path, tgt_path) = (dir.join("ref_20160608.tif"), dir.join("tgt_20160529.tif"));
-    if !ref_path.exists() || !tgt_path.exists() {
-        println!(
-            "SKIPPED: Sentinel-2 data not found in {} (see DESIGN.md, Data)",
-            dir.display()
-        );
-        return;
-    }
     let template = read_geotiff::<f32>(&ref_path).unwrap();
     let camera_side = read_geotiff::<f32>(&tgt_path).unwrap();
     let world = World::from_orthophotos(

@@ -14,9 +14,11 @@
 //!   one is refused with [`DemError::Hole`], naming where it is;
 //! - a model without a CRS is refused ([`DemError::NoCrs`]).
 //!
-//! The post spacing is the model's own, in metres, rounded to a whole number
-//! of orthophoto pixels (never finer than one): resampling finer adds no
-//! information. Post 0 sits on the orthophotos' north-west outer corner; the
+//! The post spacing is the model's finer spacing, in metres, rounded down to
+//! a whole number of orthophoto pixels (at least one): never coarser than
+//! the source, so that GDAL's bilinear kernel is not widened for
+//! down-sampling and the result is plain bilinear interpolation of the
+//! source posts. Post 0 sits on the orthophotos' north-west outer corner; the
 //! last column and row may lie up to a post beyond the east and south edges
 //! and take the height at the edge (their ground points are clamped onto it).
 
@@ -67,6 +69,8 @@ pub enum DemError {
         path: PathBuf,
         /// Where, in local metres and WGS 84.
         where_: String,
+        /// The hole's centre, local metres.
+        centre: (f64, f64),
         /// Hole width, source posts.
         cols: usize,
         /// Hole height, source posts.
@@ -157,7 +161,7 @@ pub fn import_dem(
         .map_err(|e| unreadable(e.to_string()))?;
     let dist = |i: usize| (xs[i] - xs[0]).hypot(ys[i] - ys[0]);
     let spacing = (dist(1), dist(2));
-    let s = p * (spacing.0.min(spacing.1) / p).round().max(1.0);
+    let s = p * (spacing.0.min(spacing.1) / p).floor().max(1.0);
 
     // Posts from the north-west outer corner, one spacing apart.
     let (w, h) = (
@@ -343,6 +347,7 @@ pub fn import_dem(
                     wr0 + hr0,
                     wr0 + hr1
                 ),
+                centre,
                 cols,
                 rows,
             });
