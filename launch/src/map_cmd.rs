@@ -81,52 +81,63 @@ pub fn run(args: &MapArgs) -> Result<()> {
             areas,
             density,
         } => {
-            let world_dir = world;
-            let world = World::load(world_dir)
-                .with_context(|| format!("loading the world in {}", world_dir.display()))?;
-            let areas = if areas.is_empty() {
-                default_map_areas()
-            } else {
-                areas.clone()
-            };
-            let (x0, y0, x1, y1) = world.local_extent();
-            for a in &areas {
-                if a.x0 < x0 || a.y0 < y0 || a.x1 > x1 || a.y1 > y1 {
-                    bail!(
-                        "area {:?} is outside the world in {} (local extent {x0:.0},{y0:.0} to {x1:.0},{y1:.0})",
-                        a,
-                        world_dir.display()
-                    );
-                }
-            }
-            let bar = ProgressBar::new(areas.len() as u64).with_style(
-                ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} areas {elapsed}")
-                    .expect("template")
-                    .progress_chars("=> "),
-            );
-            bar.set_prefix(format!("map ({})", detector.name()));
             let options = BuildOptions {
                 detector: *detector,
                 features_per_km2: *density,
                 ..Default::default()
             };
-            let map = MapDatabase::build(&world, &areas, &options, &|done, _| {
-                bar.set_position(done as u64)
-            })?;
-            bar.finish_and_clear();
-            if let Some(dir) = out.parent() {
-                std::fs::create_dir_all(dir)?;
-            }
-            map.save(out)?;
-            eprintln!(
-                "wrote {} landmarks ({}) to {}",
-                map.landmarks.len(),
-                detector.name(),
-                out.display()
-            );
-            Ok(())
+            let areas = if areas.is_empty() {
+                default_map_areas()
+            } else {
+                areas.clone()
+            };
+            build_map(world, out, &options, Some(areas))
         }
     }
+}
+
+/// Builds the map of the world in `world_dir` over `areas` (`None`: the
+/// whole world) and writes it to `out`.
+pub fn build_map(
+    world_dir: &std::path::Path,
+    out: &std::path::Path,
+    options: &BuildOptions,
+    areas: Option<Vec<Area>>,
+) -> Result<()> {
+    let world = World::load(world_dir)
+        .with_context(|| format!("loading the world in {}", world_dir.display()))?;
+    let (x0, y0, x1, y1) = world.local_extent();
+    let areas = areas.unwrap_or_else(|| vec![Area { x0, y0, x1, y1 }]);
+    for a in &areas {
+        if a.x0 < x0 || a.y0 < y0 || a.x1 > x1 || a.y1 > y1 {
+            bail!(
+                "area {:?} is outside the world in {} (local extent {x0:.0},{y0:.0} to {x1:.0},{y1:.0})",
+                a,
+                world_dir.display()
+            );
+        }
+    }
+    let bar = ProgressBar::new(areas.len() as u64).with_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} areas {elapsed}")
+            .expect("template")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(format!("map ({})", options.detector.name()));
+    let map = MapDatabase::build(&world, &areas, options, &|done, _| {
+        bar.set_position(done as u64)
+    })?;
+    bar.finish_and_clear();
+    if let Some(dir) = out.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    map.save(out)?;
+    eprintln!(
+        "wrote {} landmarks ({}) to {}",
+        map.landmarks.len(),
+        options.detector.name(),
+        out.display()
+    );
+    Ok(())
 }
 
 /// Builds the default ORB map of the world in `world` into `map` unless it is there already.

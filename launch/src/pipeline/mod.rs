@@ -1,6 +1,7 @@
 //! The multi-process pipeline from the launcher's side: `lodestar run`,
 //! `lodestar stats` and `lodestar swap`.
 
+pub mod bootstrap;
 pub mod evaluator;
 pub mod report;
 pub mod run_cmd;

@@ -138,10 +138,13 @@ pub fn run(args: &RunArgs) -> Result<()> {
 
 /// Resolves the scenario, builds world and map when missing, writes `DIR/pipeline.json`.
 fn prepare(args: &RunArgs) -> Result<PipelineConfig> {
-    let file = match &args.scenario {
+    let mut file = match &args.scenario {
         Some(path) => Some((path.as_path(), ScenarioFile::load(path)?)),
         None => None,
     };
+    let bootstrap = file.as_mut().map(|(path, f)| {
+        super::bootstrap::Bootstrap::new(path, f.world_import.take(), f.map_build.take())
+    });
     let mut config = resolve(file)?;
     config.run = args.run.clone();
     config.mode = args.mode;
@@ -169,6 +172,8 @@ fn prepare(args: &RunArgs) -> Result<PipelineConfig> {
     if args.build_missing && config.scenario == "default" {
         crate::world_cmd::ensure_default_world(&config.world)?;
         crate::map_cmd::ensure_default_map(&config.world, &config.map)?;
+    } else if let (true, Some(b)) = (args.build_missing, &bootstrap) {
+        b.ensure(&config)?;
     }
     config.world = std::path::absolute(&config.world)?;
     config.map = std::path::absolute(&config.map)?;

@@ -58,6 +58,10 @@ pub struct ScenarioFile {
     pub render_threads: Option<usize>,
     /// The camera.
     pub camera: Option<CameraConfig>,
+    /// Inputs to import `world` from when it is missing.
+    pub world_import: Option<super::bootstrap::WorldImport>,
+    /// Options to build `map` with when it is missing.
+    pub map_build: Option<super::bootstrap::MapBuild>,
 }
 
 impl ScenarioFile {

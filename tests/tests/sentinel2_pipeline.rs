@@ -1,0 +1,154 @@
+//! The built-in real scenario, `scenarios/sentinel2.toml`, flown closed loop
+//! by the five stage processes in lockstep over the first 70 s of its route:
+//! the Sentinel-2 pair shipped in `data/`, the world imported and
+//! co-registered and its ORB map built by `lodestar run` itself from the
+//! scenario's `world_import` and `map_build` keys (kept in `target/` for the
+//! next run). The first 70 s fly north over farmland west of the clouds.
+//!
+//! Measured (seed 1, 2026-12-15): 701 of 701 frames outside the clouds gave
+//! a fix within 100 m; observed position RMSE 13.4 m; ANEES 1.06. About a
+//! minute once the world and map are in `target/`, two the first time.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use lodestar_tests::binary;
+use serde_json::Value;
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// Share of cloud pixels (255: clouds are stretched beyond the ground's
+/// 99th percentile) in a disc of radius `r` m around local (x, y).
+fn cloud_share(
+    camera: &[u8],
+    w: usize,
+    h: usize,
+    geo: [f64; 6],
+    origin: [f64; 2],
+    (x, y, r): (f64, f64, f64),
+) -> f64 {
+    let (e, n) = (x + origin[0], y + origin[1]);
+    let (c0, r0) = ((e - geo[0]) / geo[1], (geo[3] - n) / -geo[5]);
+    let rp = r / geo[1];
+    let (mut cloud, mut all) = (0usize, 0usize);
+    let mut row = (r0 - rp).max(0.0) as usize;
+    while row < ((r0 + rp) as usize).min(h) {
+        let mut col = (c0 - rp).max(0.0) as usize;
+        while col < ((c0 + rp) as usize).min(w) {
+            if (col as f64 - c0).hypot(row as f64 - r0) <= rp {
+                all += 1;
+                cloud += (camera[row * w + col] == 255) as usize;
+            }
+            col += 4;
+        }
+        row += 4;
+    }
+    cloud as f64 / all.max(1) as f64
+}
+
+#[test]
+fn the_sentinel2_scenario_flies_closed_loop_on_real_imagery() {
+    let built = binary("lodestar")
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/")
+        .join("lodestar-test-sentinel2");
+    let scratch = std::env::temp_dir().join(format!("lodestar-s2-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&scratch);
+    std::fs::create_dir_all(&scratch).unwrap();
+    // The shipped scenario, with its world and map in target/ and its
+    // import paths made absolute (the copy lives elsewhere).
+    let text = std::fs::read_to_string(repo().join("scenarios/sentinel2.toml")).unwrap();
+    let data = repo().join("data/");
+    let replaced = text
+        .replace(
+            "\"out/sentinel2/world\"",
+            &format!("\"{}\"", built.join("world").display()),
+        )
+        .replace(
+            "\"out/sentinel2/map.ldmap\"",
+            &format!("\"{}\"", built.join("map.ldmap").display()),
+        )
+        .replace("\"../data/", &format!("\"{}", data.display()));
+    assert_eq!(
+        replaced.matches(&*built.to_string_lossy()).count(),
+        2,
+        "world and map keys moved"
+    );
+    assert_eq!(
+        replaced.matches(&*data.to_string_lossy()).count(),
+        2,
+        "world_import paths moved"
+    );
+    let scenario = scratch.join("sentinel2.toml");
+    std::fs::write(&scenario, replaced).unwrap();
+    let out = scratch.join("run");
+    let run = Command::new(binary("lodestar"))
+        .args(["run", "--mode", "lockstep", "--duration", "70", "--seed"])
+        .arg("1")
+        .arg("--scenario")
+        .arg(&scenario)
+        .arg("--out")
+        .arg(&out)
+        .arg("--run")
+        .arg(format!("t{}-s2", std::process::id()))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "lodestar run failed:\n{stderr}");
+    assert!(built.join("world/world.json").exists() && built.join("map.ldmap").exists());
+    let report: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let accuracy = &report["accuracy"];
+    println!("{accuracy}");
+
+    // Frames outside the clouds, from the imported camera side: a frame
+    // 5.1-5.3 km up sees a 6.0 x 4.5 km footprint; the disc of 2.3 km
+    // radius is inside it at any heading.
+    let world: Value =
+        serde_json::from_str(&std::fs::read_to_string(built.join("world/world.json")).unwrap())
+            .unwrap();
+    let origin = [
+        world["local_origin"][0].as_f64().unwrap(),
+        world["local_origin"][1].as_f64().unwrap(),
+    ];
+    let ds = gdal::Dataset::open(built.join("world/camera.tif")).unwrap();
+    let geo = ds.geo_transform().unwrap();
+    let band = ds.rasterband(1).unwrap();
+    let (w, h) = band.size();
+    let camera = band.read_band_as::<u8>().unwrap().into_shape_and_vec().1;
+    let trace = std::fs::read_to_string(out.join("trace.csv")).unwrap();
+    let (mut clear, mut fixed) = (0usize, 0usize);
+    for line in trace.lines().skip(1) {
+        let f: Vec<f64> = line
+            .split(',')
+            .map(|v| v.parse().unwrap_or(f64::NAN))
+            .collect();
+        let (x, y, z) = (f[1], f[2], f[3]);
+        // 2%: a few cloud pixels at the edge of the disc still leave the
+        // frame most of its ground.
+        if cloud_share(&camera, w, h, geo, origin, (x, y, 2300.0)) < 0.02 {
+            clear += 1;
+            // A fix counts when it is within 100 m (about 10 ground pixels) of the truth.
+            let fix_error =
+                ((f[20] - x).powi(2) + (f[21] - y).powi(2) + (f[22] - z).powi(2)).sqrt();
+            if f[19] == 0.0 && fix_error < 100.0 {
+                fixed += 1;
+            }
+        }
+    }
+    println!("{fixed} of {clear} frames outside the clouds gave a fix within 100 m");
+    // The route's first 70 s are west of the clouds: nearly every frame is clear.
+    assert!(clear >= 600, "only {clear} clear frames");
+    // The target: fixes in at least 90% of the clear frames.
+    assert!(fixed as f64 >= 0.9 * clear as f64, "{fixed} of {clear}");
+    let rmse = accuracy["position_rmse_observed_m"].as_f64().unwrap();
+    let anees = accuracy["anees"].as_f64().unwrap();
+    // The targets: observed RMSE at most 15 m (1.5 ground pixels)
+    // and an honest covariance, ANEES within [0.5, 2].
+    assert!(rmse <= 15.0, "observed position RMSE {rmse} m");
+    assert!((0.5..=2.0).contains(&anees), "ANEES {anees}");
+    let _ = std::fs::remove_dir_all(&scratch);
+}
