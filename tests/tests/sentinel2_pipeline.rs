@@ -3,7 +3,7 @@
 //! the Sentinel-2 pair shipped in `data/`, the world imported and
 //! co-registered and its ORB map built by `lodestar run` itself from the
 //! scenario's `world_import` and `map_build` keys (kept in `target/` for the
-//! next run). The first 70 s fly north over farmland west of the clouds.
+//! next run, keyed by the scenario's text). The first 70 s fly north over farmland west of the clouds.
 //!
 //! Measured (seed 1, 2026-12-15): 701 of 701 frames outside the clouds gave
 //! a fix within 100 m; observed position RMSE 13.4 m; ANEES 1.06. About a
@@ -50,17 +50,25 @@ fn cloud_share(
 
 #[test]
 fn the_sentinel2_scenario_flies_closed_loop_on_real_imagery() {
+    let text = std::fs::read_to_string(repo().join("scenarios/sentinel2.toml")).unwrap();
+    // The world and map in target/, keyed by the scenario's text, so that an
+    // edited scenario never flies a stale map.
+    let key = {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        text.hash(&mut h);
+        h.finish()
+    };
     let built = binary("lodestar")
         .parent()
         .and_then(Path::parent)
         .expect("target/")
-        .join("lodestar-test-sentinel2");
+        .join(format!("lodestar-test-sentinel2-{key:016x}"));
     let scratch = std::env::temp_dir().join(format!("lodestar-s2-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&scratch);
     std::fs::create_dir_all(&scratch).unwrap();
     // The shipped scenario, with its world and map in target/ and its
     // import paths made absolute (the copy lives elsewhere).
-    let text = std::fs::read_to_string(repo().join("scenarios/sentinel2.toml")).unwrap();
     let data = repo().join("data/");
     let replaced = text
         .replace(

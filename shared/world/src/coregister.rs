@@ -100,7 +100,7 @@ pub fn measure_shift(
         let mut n = 0usize;
         for row in r0..r0 + WINDOW {
             for &v in &r.data[row * w + c0..row * w + c0 + WINDOW] {
-                if !(v > 0.0) || v as f64 > cut {
+                if v.is_nan() || v <= 0.0 || v as f64 > cut {
                     n += 1;
                 }
             }

@@ -6,7 +6,7 @@
 //!
 //! Before warping, the import checks what the warp would hide:
 //! - the model must cover the orthophotos: every post's ground point must lie
-//!   inside the model's raster, else [`DemError::Uncovered`] says how much is
+//!   between the model's outermost post centres, else [`DemError::Uncovered`] says how much is
 //!   missing (% of the area, metres in from which edge);
 //! - no-data inside the area: a hole of at most [`MAX_FILLED_HOLE`] source
 //!   posts across is filled by linear interpolation along its row and column
@@ -194,7 +194,10 @@ pub fn import_dem(
     for k in 0..u.len() {
         (u[k], v[k]) = inv.apply(u[k], v[k]);
     }
-    let covered = |k: usize| u[k] >= 0.0 && v[k] >= 0.0 && u[k] <= sw as f64 && v[k] <= sh as f64;
+    // Covered: between the model's outermost post centres, where bilinear
+    // interpolation has its four posts.
+    let (umax, vmax) = (sw as f64 - 0.5, sh as f64 - 0.5);
+    let covered = |k: usize| u[k] >= 0.5 && v[k] >= 0.5 && u[k] <= umax && v[k] <= vmax;
     let uncovered: Vec<usize> = (0..w * h).filter(|&k| !covered(k)).collect();
     if !uncovered.is_empty() {
         let percent = 100.0 * uncovered.len() as f64 / (w * h) as f64;
