@@ -3,7 +3,8 @@
 //! the Sentinel-2 pair shipped in `data/`, the world imported and
 //! co-registered and its ORB map built by `lodestar run` itself from the
 //! scenario's `world_import` and `map_build` keys (kept in `target/` for the
-//! next run, keyed by the scenario's text). The first 70 s fly north over farmland west of the clouds.
+//! next run, keyed by the scenario's text). The first 70 s fly north over
+//! farmland west of the clouds.
 //!
 //! Measured (seed 1, 2026-12-15): 701 of 701 frames outside the clouds gave
 //! a fix within 100 m; observed position RMSE 13.4 m; ANEES 1.06. About a
