@@ -37,6 +37,7 @@ enum WorldCommand {
     },
     /// Make a world from your own GeoTIFFs: two orthophotos of the same grid
     /// (any numeric type; stretched to 8 bits) and a height model or a flat height.
+    #[command(group(clap::ArgGroup::new("terrain").required(true).args(["dem", "flat_height"])))]
     Import {
         /// The map-side orthophoto.
         #[arg(long)]
