@@ -6,9 +6,9 @@
 //! next run, keyed by the scenario's text). The first 70 s fly north over
 //! farmland west of the clouds.
 //!
-//! Measured (seed 1, 2026-12-15): 701 of 701 frames outside the clouds gave
-//! a fix within 100 m; observed position RMSE 13.4 m; ANEES 1.06. About a
-//! minute once the world and map are in `target/`, two the first time.
+//! Measured (seed 1, 2026-12-15): 700 of 701 frames outside the clouds gave
+//! a fix within 100 m; observed position RMSE 14.2 m; ANEES 0.80. Under a
+//! minute on a quiet machine including the import and the map build.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
