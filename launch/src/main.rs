@@ -8,6 +8,7 @@ mod map_cmd;
 mod montecarlo_cmd;
 mod pipeline;
 mod pose_cmd;
+mod record_cmd;
 mod world_cmd;
 
 use clap::{Parser, Subcommand};
@@ -38,6 +39,8 @@ enum Command {
     Run(pipeline::run_cmd::RunArgs),
     /// The live per-stage table of a running pipeline.
     Stats(pipeline::stats_cmd::StatsArgs),
+    /// Record a simulated flight as a recorded-flight dataset (replay it with `replay = "DIR"`).
+    Record(record_cmd::RecordArgs),
     /// Replace one stage of a running pipeline with a new process (make before break).
     Swap(pipeline::swap_cmd::SwapArgs),
     /// The pipeline's benchmarks: transport, per-stage latency, the deadline study.
@@ -55,6 +58,7 @@ fn main() {
         Command::World(args) => world_cmd::run(&args),
         Command::Map(args) => map_cmd::run(&args),
         Command::Run(args) => pipeline::run_cmd::run(&args),
+        Command::Record(args) => record_cmd::run(&args),
         Command::Stats(args) => pipeline::stats_cmd::run(&args),
         Command::Swap(args) => pipeline::swap_cmd::run(&args),
         Command::Bench(args) => bench_cmd::run(&args),

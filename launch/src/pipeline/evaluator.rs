@@ -10,7 +10,9 @@ use serde_json::{json, Value};
 /// One tick's figures.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct TickRecord {
-    /// True position and velocity.
+    /// The source published this tick.
+    pub flown: bool,
+    /// True position and velocity (none in a replay without truth).
     pub truth: Option<[f64; 6]>,
     /// Reference position.
     pub reference: Option<[f64; 3]>,
@@ -47,6 +49,9 @@ pub struct Trace {
     pub last_matches_tick: Option<u64>,
     /// Newest tick of a fix.
     pub last_fix_tick: Option<u64>,
+    /// A replay without `truth.csv`: the truth messages carry ticks only,
+    /// and every accuracy figure is null.
+    pub no_truth: bool,
 }
 
 fn newer(a: Option<u64>, b: u64) -> Option<u64> {
@@ -57,7 +62,8 @@ impl Trace {
     /// Records a truth message.
     pub fn truth(&mut self, t: &Truth) {
         let r = self.ticks.entry(t.stamp.tick).or_default();
-        r.truth = Some(t.state);
+        r.flown = true;
+        r.truth = (!self.no_truth).then_some(t.state);
         r.reference = Some(t.reference);
         r.misses_so_far = t.deadline_misses;
         if self.last_truth.is_none_or(|l| t.stamp.tick >= l.stamp.tick) {

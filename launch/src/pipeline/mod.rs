@@ -2,6 +2,7 @@
 //! `lodestar stats` and `lodestar swap`.
 
 pub mod evaluator;
+pub mod replay;
 pub mod report;
 pub mod run_cmd;
 pub mod scenario;

@@ -181,7 +181,7 @@ pub fn build(
             })
             .collect()
     };
-    let ticks_flown = trace.ticks.values().filter(|r| r.truth.is_some()).count() as u64;
+    let ticks_flown = trace.ticks.values().filter(|r| r.flown).count() as u64;
     Ok(json!({
         "scenario": config.scenario,
         "mode": config.mode.name(),

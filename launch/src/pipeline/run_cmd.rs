@@ -137,7 +137,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
 }
 
 /// Resolves the scenario, builds world and map when missing, writes `DIR/pipeline.json`.
-fn prepare(args: &RunArgs) -> Result<PipelineConfig> {
+pub(crate) fn prepare(args: &RunArgs) -> Result<PipelineConfig> {
     let file = match &args.scenario {
         Some(path) => Some((path.as_path(), ScenarioFile::load(path)?)),
         None => None,
@@ -228,7 +228,7 @@ struct Subscriptions {
     launcher: Input<LauncherRequest>,
 }
 
-fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
+pub(crate) fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
     check_not_running(&config.run)?;
     let bus = Bus::new(&config.run, "launcher", std::process::id())?;
     let (cleaned, failed) = bus.clean_up_dead_nodes();
@@ -288,7 +288,10 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
 
     let config_path = config.out.join("pipeline.json");
     let mut metrics = Metrics::new("launcher", 0, config.tick_ns());
-    let mut trace = Trace::default();
+    let mut trace = Trace {
+        no_truth: config.replay.as_ref().is_some_and(|r| !r.truth),
+        ..Trace::default()
+    };
     let mut stats: BTreeMap<(String, u32), StageStats> = BTreeMap::new();
     let mut active: BTreeMap<String, StageProcess> = BTreeMap::new();
     let mut events: Vec<StageEvent> = Vec::new();

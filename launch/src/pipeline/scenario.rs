@@ -58,6 +58,8 @@ pub struct ScenarioFile {
     pub render_threads: Option<usize>,
     /// The camera.
     pub camera: Option<CameraConfig>,
+    /// Replay the recorded flight in this dataset folder (README, "Recorded flights").
+    pub replay: Option<PathBuf>,
 }
 
 impl ScenarioFile {
@@ -110,6 +112,8 @@ pub fn default_config() -> PipelineConfig {
         pkf_form: "range".into(),
         render_threads: 2,
         out: "out/run".into(),
+        replay: None,
+        record: None,
     }
 }
 
@@ -156,5 +160,9 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
         .reference()
         .with_context(|| format!("scenario {}", path.display()))?;
     c.ticks = (reference.duration() / c.dt).floor() as u64;
+    if let Some(dir) = f.replay {
+        super::replay::apply(&mut c, &dir)
+            .with_context(|| format!("scenario {}", path.display()))?;
+    }
     Ok(c)
 }

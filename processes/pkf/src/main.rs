@@ -15,8 +15,6 @@ use lodestar_filter::{
 use lodestar_messages::{EstimateMsg, Fix, FixStatus, Stamp, Tick};
 use lodestar_stage::{main_of, now_ns, Context, Flow, Harness, Input, Mode, Output, Stage, Topic};
 use nalgebra::{Matrix6, Vector3, Vector6};
-use rand::Rng;
-use rand_distr::StandardNormal;
 
 /// Ticks of history kept for late fixes.
 const HISTORY: usize = 64;
@@ -72,15 +70,7 @@ impl PkfStage {
             elevation,
         };
         // The launch point is known to within the initial sigmas.
-        let start = config.reference()?.at_tick(0, config.dt);
-        let sigma = Vector6::from(config.initial_sigma);
-        let mut rng = config.rng("initial-estimate", 0);
-        let mut x = Vector6::zeros();
-        x.fixed_rows_mut::<3>(0).copy_from(&start.position);
-        x.fixed_rows_mut::<3>(3).copy_from(&start.velocity);
-        for i in 0..6 {
-            x[i] += rng.sample::<f64, _>(StandardNormal) * sigma[i];
-        }
+        let (x, sigma) = config.initial_estimate()?;
         let initial = Estimate {
             x,
             p: Matrix6::from_diagonal(&sigma.component_mul(&sigma)),

@@ -7,10 +7,19 @@
 //! command is held. Lockstep: tick k+1 starts when the command of tick k
 //! arrives; a frame that got no answer in two seconds is sent again (the
 //! stages downstream drop what they have already served).
+//!
+//! Replay (`replay` in the config): the flight is a recorded one. Each tick
+//! sends the acceleration `motion.csv` says was flown over it, the frame
+//! whose time is nearest the tick (undistorted with `camera.yaml`; a missing
+//! or unreadable one is a dropped frame and the flight goes on) and the
+//! recorded truth; commands are still awaited and counted, but not flown
+//! (open loop). Record (`record` in the config): every tick's frame (PNG),
+//! acceleration and truth also go into a dataset folder.
 
 use std::time::Duration;
 
 use anyhow::{Context as _, Result};
+use lodestar_dataset::{Dataset, DatasetWriter, FrameReader, FrameSchedule};
 use lodestar_flight::{camera_pose_from_flight, ReferenceTrajectory, TrueUav};
 use lodestar_geometry::PinholeCamera;
 use lodestar_messages::{Command, FrameHeader, Stamp, Tick, Truth};
@@ -23,11 +32,36 @@ use nalgebra::{Vector3, Vector6};
 /// Lockstep: resend a frame that got no command in this long.
 const RESEND_NS: u64 = 2_000_000_000;
 
+/// Where the flight comes from.
+enum Flight {
+    /// Flown here and rendered over the world.
+    Simulated(Box<FrameRenderer<'static>>),
+    /// Read from a dataset.
+    Replayed(Box<Replay>),
+}
+
+/// A recorded flight being replayed.
+struct Replay {
+    dataset: Dataset,
+    reader: FrameReader,
+    schedule: FrameSchedule,
+    has_truth: bool,
+    width: usize,
+    height: usize,
+    /// Frames that could not be read.
+    dropped: u64,
+}
+
 struct Source {
-    renderer: FrameRenderer<'static>,
+    flight: Flight,
     camera: PinholeCamera,
     reference: ReferenceTrajectory,
+    /// The true UAV (replay: the recorded state, zeros without truth).
     uav: TrueUav,
+    /// `lodestar record`: the dataset written as the flight goes.
+    recorder: Option<DatasetWriter>,
+    /// Newest tick recorded.
+    recorded: Option<u64>,
     mode: Mode,
     paced: bool,
     dt: f64,
@@ -52,6 +86,8 @@ struct Source {
     sent_at_ns: u64,
     started: bool,
     frames: FrameOutput,
+    /// A replayed frame read into its loaned sample, sent after the tick message.
+    replay_frame: Option<lodestar_stage::bus::FrameSample>,
     tick_out: Output<Tick>,
     truth_out: Output<Truth>,
     commands: Input<Command>,
@@ -61,27 +97,67 @@ struct Source {
 impl Source {
     fn new(h: &mut Harness) -> Result<Self> {
         let config = h.config().clone();
-        let world = World::load(&config.world)
-            .with_context(|| format!("world {}", config.world.display()))?;
-        // The world lives as long as the process.
-        let world: &'static World = Box::leak(Box::new(world));
         let c = &config.camera;
         let camera = PinholeCamera::new(c.fx, c.fy, c.cx, c.cy);
-        let renderer = FrameRenderer::new(world, camera, c.width as usize, c.height as usize)
-            .with_threads(config.render_threads.max(1));
         let reference = config.reference()?;
-        let start = reference.at_tick(0, config.dt);
-        let mut state = Vector6::zeros();
-        state.fixed_rows_mut::<3>(0).copy_from(&start.position);
-        state.fixed_rows_mut::<3>(3).copy_from(&start.velocity);
+        let flight = match &config.replay {
+            None => {
+                let world = World::load(&config.world)
+                    .with_context(|| format!("world {}", config.world.display()))?;
+                // The world lives as long as the process.
+                let world: &'static World = Box::leak(Box::new(world));
+                Flight::Simulated(Box::new(
+                    FrameRenderer::new(world, camera, c.width as usize, c.height as usize)
+                        .with_threads(config.render_threads.max(1)),
+                ))
+            }
+            Some(r) => {
+                let dataset = Dataset::load(&r.dir, config.dt)
+                    .with_context(|| format!("replay {}", r.dir.display()))?;
+                let reader = dataset.reader()?;
+                let schedule = dataset.schedule(config.dt, config.ticks);
+                eprintln!(
+                    "lodestar-source: replaying {}: {} frames at {} ticks ({} skipped, {} more than 1 ms off their tick, largest offset {:.3} ms), undistortion {}",
+                    r.dir.display(),
+                    dataset.frames.len(),
+                    schedule.by_tick.len(),
+                    schedule.skipped,
+                    schedule.off_tick,
+                    schedule.max_offset_s * 1e3,
+                    if reader.undistorts() { "on" } else { "off (no distortion)" },
+                );
+                Flight::Replayed(Box::new(Replay {
+                    width: dataset.calibration.width as usize,
+                    height: dataset.calibration.height as usize,
+                    has_truth: dataset.truth.is_some(),
+                    dataset,
+                    reader,
+                    schedule,
+                    dropped: 0,
+                }))
+            }
+        };
+        let state = match &flight {
+            Flight::Replayed(r) => replayed_state(r, 0, config.dt),
+            Flight::Simulated(_) => config.launch_state()?,
+        };
         let uav = TrueUav::new(state, config.model(), config.limits());
+        let recorder = match &config.record {
+            Some(dir) => Some(
+                DatasetWriter::open(dir)
+                    .with_context(|| format!("recording into {}", dir.display()))?,
+            ),
+            None => None,
+        };
         h.wake_on(&Topic::Commands)?;
         let bus = h.bus();
         Ok(Self {
-            renderer,
+            flight,
             camera,
             reference,
             uav,
+            recorder,
+            recorded: None,
             mode: config.mode,
             paced: config.paced,
             dt: config.dt,
@@ -100,6 +176,7 @@ impl Source {
             sent_at_ns: 0,
             started: false,
             frames: bus.frame_output((c.width * c.height) as usize)?,
+            replay_frame: None,
             tick_out: bus.output(Topic::Ticks)?,
             truth_out: bus.output(Topic::Truth)?,
             commands: bus.input(Topic::Commands, 64)?,
@@ -120,7 +197,44 @@ impl Source {
         self.capture_ns = start;
         let tick = self.tick;
         let stamp = Stamp::new(0, tick, self.capture_ns);
-        let has_frame = camera_on && tick.is_multiple_of(self.frame_every);
+        let t = tick as f64 * self.dt;
+        let has_frame = match &mut self.flight {
+            Flight::Simulated(_) => camera_on && tick.is_multiple_of(self.frame_every),
+            // A frame that cannot be read is dropped: the tick goes out without it.
+            Flight::Replayed(r) => {
+                let pixels = r.width * r.height;
+                match r.schedule.by_tick.get(&tick) {
+                    Some(&i) if camera_on => {
+                        let mut sample = self.frames.loan(pixels)?;
+                        match r.reader.read(i, sample.payload_mut()) {
+                            Ok(()) => {
+                                *sample.user_header_mut() = FrameHeader {
+                                    stamp,
+                                    width: r.width as u32,
+                                    height: r.height as u32,
+                                    intrinsics: [
+                                        self.camera.fx,
+                                        self.camera.fy,
+                                        self.camera.cx,
+                                        self.camera.cy,
+                                    ],
+                                };
+                                self.replay_frame = Some(sample);
+                                true
+                            }
+                            Err(e) => {
+                                r.dropped += 1;
+                                ctx.metrics.dropped(1);
+                                ctx.metrics.note_error(&format!("tick {tick}: {e}"));
+                                eprintln!("lodestar-source: tick {tick}: {e} (dropped)");
+                                false
+                            }
+                        }
+                    }
+                    _ => false,
+                }
+            }
+        };
         self.tick_out.send(Tick {
             stamp,
             applied_accel: applied.into(),
@@ -129,7 +243,13 @@ impl Source {
             deadline_missed: missed as u8,
             _pad: [0; 6],
         })?;
-        if has_frame {
+        let record = self.recorder.is_some() && self.recorded.is_none_or(|r| tick > r);
+        if let Some(sample) = self.replay_frame.take() {
+            self.frames.send(sample)?;
+        } else if has_frame {
+            let Flight::Simulated(renderer) = &mut self.flight else {
+                unreachable!("a replayed frame is loaned above")
+            };
             let mut rng = self.config.rng("attitude", tick);
             let pose = camera_pose_from_flight(
                 &self.uav.position(),
@@ -137,15 +257,18 @@ impl Source {
                 self.attitude_sigma,
                 &mut rng,
             );
-            let pixels = self.renderer.width() * self.renderer.height();
-            let mut sample = self.frames.loan(pixels)?;
-            self.renderer
+            let (width, height) = (renderer.width(), renderer.height());
+            let mut sample = self.frames.loan(width * height)?;
+            renderer
                 .render(&pose, sample.payload_mut())
                 .with_context(|| format!("rendering frame {tick}"))?;
+            if let (true, Some(w)) = (record, self.recorder.as_mut()) {
+                w.frame(t, tick, sample.payload(), width as u32, height as u32)?;
+            }
             *sample.user_header_mut() = FrameHeader {
                 stamp,
-                width: self.renderer.width() as u32,
-                height: self.renderer.height() as u32,
+                width: width as u32,
+                height: height as u32,
                 intrinsics: [
                     self.camera.fx,
                     self.camera.fy,
@@ -154,6 +277,18 @@ impl Source {
                 ],
             };
             self.frames.send(sample)?;
+        }
+        if let Flight::Replayed(r) = &self.flight {
+            self.uav.state = replayed_state(r, tick, self.dt);
+        }
+        if let (true, Some(w)) = (record, self.recorder.as_mut()) {
+            if tick > 0 {
+                // The acceleration flown over the tick that just ended.
+                w.motion((tick - 1) as f64 * self.dt, applied.into())?;
+            }
+            w.truth(t, self.uav.state.into())?;
+            w.flush()?;
+            self.recorded = Some(tick);
         }
         let r = self.reference.at_tick(tick as usize, self.dt);
         self.truth_out.send(Truth {
@@ -184,8 +319,17 @@ impl Source {
                 self.held.0
             }
         };
-        let mut rng = self.config.rng("wind", self.tick);
-        let applied = self.uav.fly(&command, &mut rng);
+        let applied = match &self.flight {
+            Flight::Simulated(_) => {
+                let mut rng = self.config.rng("wind", self.tick);
+                self.uav.fly(&command, &mut rng)
+            }
+            // Open loop: the recorded acceleration over the coming tick.
+            Flight::Replayed(r) => {
+                let t = self.tick as f64 * self.dt;
+                Vector3::from(r.dataset.motion.mean(t, t + self.dt))
+            }
+        };
         self.tick += 1;
         self.publish(ctx, applied, missed, camera_on)
     }
@@ -301,6 +445,8 @@ impl Stage for Source {
         }
         self.started = true;
         self.sent_at_ns = now_ns();
+        // The predecessor recorded up to its last tick.
+        self.recorded = Some(self.tick);
         Ok(())
     }
 
@@ -311,12 +457,33 @@ impl Stage for Source {
     }
 
     fn extra(&self) -> serde_json::Value {
-        serde_json::json!({
+        let mut v = serde_json::json!({
             "command_deadline_misses": self.misses,
             "lockstep_resends": self.resends,
             "tick": self.tick,
-        })
+        });
+        if let Flight::Replayed(r) = &self.flight {
+            v["replay"] = serde_json::json!({
+                "frames_sent_at_ticks": r.schedule.by_tick.len(),
+                "frames_skipped": r.schedule.skipped,
+                "frames_unreadable": r.dropped,
+                "frames_off_tick": r.schedule.off_tick,
+                "max_frame_offset_ms": r.schedule.max_offset_s * 1e3,
+                "truth": r.has_truth,
+            });
+        }
+        v
     }
+}
+
+/// The recorded state at `tick`: the truth where there is one, else zeros
+/// (the launcher then reports no accuracy).
+fn replayed_state(r: &Replay, tick: u64, dt: f64) -> Vector6<f64> {
+    r.dataset
+        .truth
+        .as_ref()
+        .and_then(|t| t.at(tick as f64 * dt))
+        .map_or_else(Vector6::zeros, Vector6::from)
 }
 
 fn main() {

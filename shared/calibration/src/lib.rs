@@ -230,6 +230,57 @@ impl CameraCalibration {
     }
 }
 
+impl CameraCalibration {
+    /// The maps that do the opposite of [`Self::undistorter`]: they turn a
+    /// pinhole frame of `K` into the frame this camera would have taken,
+    /// distortion and all (for tests and synthetic data). Each distorted
+    /// pixel is undistorted with OpenCV's `undistortPointsIter` to where it
+    /// samples the pinhole frame; outside that frame it is black.
+    pub fn distorter(&self) -> Result<Undistorter, CalibrationError> {
+        let (w, h) = (self.width as i32, self.height as i32);
+        let mut pixels = cv::Vector::<cv::Point2f>::with_capacity((w * h) as usize);
+        for v in 0..h {
+            for u in 0..w {
+                pixels.push(cv::Point2f::new(u as f32, v as f32));
+            }
+        }
+        let k = self.camera_matrix()?;
+        let d = Mat::from_slice(&self.distortion)?.try_clone()?;
+        let mut ideal = cv::Vector::<cv::Point2f>::new();
+        // Iterated to convergence: the default 5 iterations are off by
+        // pixels at the corners of a strongly distorted lens.
+        let criteria = cv::TermCriteria::new(
+            cv::TermCriteria_Type::COUNT as i32 + cv::TermCriteria_Type::EPS as i32,
+            100,
+            1e-9,
+        )?;
+        opencv::calib3d::undistort_points_iter(
+            &pixels,
+            &mut ideal,
+            &k,
+            &d,
+            &Mat::default(),
+            &k,
+            criteria,
+        )?;
+        let (mut map1, mut map2) = (
+            Mat::new_rows_cols_with_default(h, w, cv::CV_32FC1, cv::Scalar::all(0.0))?,
+            Mat::new_rows_cols_with_default(h, w, cv::CV_32FC1, cv::Scalar::all(0.0))?,
+        );
+        for (i, p) in ideal.iter().enumerate() {
+            let (v, u) = (i as i32 / w, i as i32 % w);
+            *map1.at_2d_mut::<f32>(v, u)? = p.x;
+            *map2.at_2d_mut::<f32>(v, u)? = p.y;
+        }
+        Ok(Undistorter {
+            width: self.width,
+            height: self.height,
+            map1,
+            map2,
+        })
+    }
+}
+
 /// Undistorts 8-bit gray frames of one camera: the maps of
 /// `initUndistortRectifyMap`, applied per frame with `remap` (bilinear).
 pub struct Undistorter {

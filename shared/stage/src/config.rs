@@ -136,6 +136,27 @@ pub struct PipelineConfig {
     pub render_threads: usize,
     /// Where stages write their histograms (`DIR/stages`).
     pub out: PathBuf,
+    /// Replay this recorded flight instead of simulating one (scenario key `replay`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replay: Option<ReplayConfig>,
+    /// `lodestar record`: the source also writes the flight into this dataset folder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub record: Option<PathBuf>,
+}
+
+/// A recorded flight to replay, as the launcher found it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ReplayConfig {
+    /// The dataset folder (absolute).
+    pub dir: PathBuf,
+    /// The dataset has `truth.csv` (without it the report's accuracy is null).
+    pub truth: bool,
+    /// Initial position and velocity of `dataset.json` (the launch point).
+    pub initial: [f64; 6],
+    /// The filter starts at `initial` plus an error drawn from
+    /// `initial_sigma` with the seed (a recorded simulated flight), not at
+    /// `initial` itself.
+    pub draw_initial_error: bool,
 }
 
 impl PipelineConfig {
@@ -232,6 +253,35 @@ impl PipelineConfig {
         lodestar_flight::ReferenceTrajectory::through_waypoints(&points, self.speed).ok_or_else(
             || anyhow::anyhow!("waypoints: no trajectory through them (repeated points?)"),
         )
+    }
+
+    /// Where the flight starts, position and velocity: the recorded
+    /// flight's initial estimate, or the reference's start.
+    pub fn launch_state(&self) -> Result<nalgebra::Vector6<f64>> {
+        if let Some(r) = &self.replay {
+            return Ok(nalgebra::Vector6::from(r.initial));
+        }
+        let start = self.reference()?.at_tick(0, self.dt);
+        let mut x = nalgebra::Vector6::zeros();
+        x.fixed_rows_mut::<3>(0).copy_from(&start.position);
+        x.fixed_rows_mut::<3>(3).copy_from(&start.velocity);
+        Ok(x)
+    }
+
+    /// The filter's initial state and its standard deviations: the launch
+    /// state, plus an error drawn from `initial_sigma` with the seed in a
+    /// simulated flight (and in the replay of one).
+    pub fn initial_estimate(&self) -> Result<(nalgebra::Vector6<f64>, nalgebra::Vector6<f64>)> {
+        use rand::Rng as _;
+        let mut x = self.launch_state()?;
+        let sigma = nalgebra::Vector6::from(self.initial_sigma);
+        if self.replay.as_ref().is_none_or(|r| r.draw_initial_error) {
+            let mut rng = self.rng("initial-estimate", 0);
+            for i in 0..6 {
+                x[i] += rng.sample::<f64, _>(rand_distr::StandardNormal) * sigma[i];
+            }
+        }
+        Ok((x, sigma))
     }
 
     /// The motion model of eq. 2.

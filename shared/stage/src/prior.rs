@@ -47,13 +47,13 @@ pub fn pose_prior(config: &PipelineConfig, estimate: &EstimateMsg, tick: u64) ->
 }
 
 /// What is known before the first fix: the launch point (the reference's
-/// start, where the flight begins) within the initial standard deviations.
+/// start, where the flight begins, or a recorded flight's initial estimate)
+/// within the initial standard deviations.
 pub fn launch_estimate(config: &PipelineConfig) -> Option<EstimateMsg> {
-    let start = config.reference().ok()?.at_tick(0, config.dt);
+    let start = config.launch_state().ok()?;
     let mut e = EstimateMsg::default();
     e.stamp.version = lodestar_messages::VERSION;
-    e.x[..3].copy_from_slice(start.position.as_slice());
-    e.x[3..].copy_from_slice(start.velocity.as_slice());
+    e.x.copy_from_slice(start.as_slice());
     for (i, s) in config.initial_sigma.iter().enumerate() {
         e.p[i][i] = s * s;
     }
