@@ -253,7 +253,7 @@ impl Trace {
         json!({
             "position_rmse_m": finite(rms(sq, n)),
             "position_rmse_observed_m": finite(rms(sq_obs, n_obs)),
-            "max_position_error_m": finite(max_err),
+            "max_position_error_m": finite(if n == 0 { f64::NAN } else { max_err }),
             "tracking_rmse_m": finite(rms(track_sq, n_track)),
             "anees": finite(if n_nees == 0 { f64::NAN } else { nees / n_nees as f64 / 3.0 }),
             "fixes": fixes,

@@ -225,8 +225,8 @@ impl Source {
                             Err(e) => {
                                 r.dropped += 1;
                                 ctx.metrics.dropped(1);
-                                ctx.metrics.note_error(&format!("tick {tick}: {e}"));
-                                eprintln!("lodestar-source: tick {tick}: {e} (dropped)");
+                                ctx.metrics
+                                    .note_error(&format!("tick {tick}: {e} (dropped)"));
                                 false
                             }
                         }
