@@ -19,7 +19,7 @@
 use std::time::Duration;
 
 use anyhow::{Context as _, Result};
-use lodestar_dataset::{Dataset, DatasetWriter, FrameReader, FrameSchedule};
+use lodestar_dataset::{Dataset, DatasetWriter, FrameSchedule, Prefetcher};
 use lodestar_flight::{camera_pose_from_flight, ReferenceTrajectory, TrueUav};
 use lodestar_geometry::PinholeCamera;
 use lodestar_messages::{Command, FrameHeader, Stamp, Tick, Truth};
@@ -31,6 +31,8 @@ use nalgebra::{Vector3, Vector6};
 
 /// Lockstep: resend a frame that got no command in this long.
 const RESEND_NS: u64 = 2_000_000_000;
+/// Replay: frames decoded ahead of the flight.
+const PREFETCH: usize = 2;
 
 /// Where the flight comes from.
 enum Flight {
@@ -43,7 +45,8 @@ enum Flight {
 /// A recorded flight being replayed.
 struct Replay {
     dataset: Dataset,
-    reader: FrameReader,
+    /// Decodes the coming frames on its own thread while the source waits.
+    frames: Prefetcher,
     schedule: FrameSchedule,
     has_truth: bool,
     width: usize,
@@ -115,7 +118,11 @@ impl Source {
                 let dataset = Dataset::load(&r.dir, config.dt)
                     .with_context(|| format!("replay {}", r.dir.display()))?;
                 let reader = dataset.reader()?;
+                let undistorts = reader.undistorts();
                 let schedule = dataset.schedule(config.dt, config.ticks);
+                let order = schedule.by_tick.values().copied().collect();
+                let mut frames = Prefetcher::new(reader, order, dataset.pixels(), PREFETCH);
+                frames.start();
                 eprintln!(
                     "lodestar-source: replaying {}: {} frames at {} ticks ({} skipped, {} more than 1 ms off their tick, largest offset {:.3} ms), undistortion {}",
                     r.dir.display(),
@@ -124,14 +131,14 @@ impl Source {
                     schedule.skipped,
                     schedule.off_tick,
                     schedule.max_offset_s * 1e3,
-                    if reader.undistorts() { "on" } else { "off (no distortion)" },
+                    if undistorts { "on" } else { "off (no distortion)" },
                 );
                 Flight::Replayed(Box::new(Replay {
                     width: dataset.calibration.width as usize,
                     height: dataset.calibration.height as usize,
                     has_truth: dataset.truth.is_some(),
                     dataset,
-                    reader,
+                    frames,
                     schedule,
                     dropped: 0,
                 }))
@@ -206,7 +213,7 @@ impl Source {
                 match r.schedule.by_tick.get(&tick) {
                     Some(&i) if camera_on => {
                         let mut sample = self.frames.loan(pixels)?;
-                        match r.reader.read(i, sample.payload_mut()) {
+                        match r.frames.take(i, sample.payload_mut()) {
                             Ok(()) => {
                                 *sample.user_header_mut() = FrameHeader {
                                     stamp,

@@ -2,17 +2,19 @@
 //! frame files from the page cache: `cargo bench -p lodestar-dataset
 //! --bench replay -- DIR` with DIR a recorded dataset (`lodestar record`).
 //!
-//! Three passes over every frame, after one pass that warms the page cache:
-//! the file's bytes alone (`std::fs::read`), the replay read as the source
-//! does it (decode and, when `camera.yaml` has distortion, undistort into
-//! the frame buffer), and the replay read with a k1 = -0.2 lens forced on
-//! (the undistortion's cost on these frames). Prints p50, p99 and max of
-//! each and the p99 the replay adds (target: at most 2 ms).
+//! Passes over every frame, after one pass that warms the page cache: the
+//! file's bytes alone (`std::fs::read`); the replay read on the caller's
+//! thread (decode and, when `camera.yaml` has distortion, undistort), as is
+//! and with a k1 = -0.2 lens forced on; and what the source stage pays per
+//! tick, the frame taken from the [`Prefetcher`] that decoded it during the
+//! previous tick (paced at 10 Hz, as is and with the lens). Prints p50, p99
+//! and max of each and the p99 the source's take adds over the file read
+//! (target: at most 2 ms).
 
 use std::time::Instant;
 
 use hdrhistogram::Histogram;
-use lodestar_dataset::{Dataset, FrameRef};
+use lodestar_dataset::{Dataset, FrameRef, Prefetcher};
 
 fn summary(name: &str, h: &Histogram<u64>) {
     println!(
@@ -31,6 +33,23 @@ fn replay_pass(d: &Dataset) -> Histogram<u64> {
     for i in 0..d.frames.len() {
         let start = Instant::now();
         if reader.read(i, &mut buf).is_ok() {
+            h.record(start.elapsed().as_nanos() as u64).unwrap();
+        }
+    }
+    h
+}
+
+/// The source's view: one take a tick, the prefetcher decoding meanwhile.
+fn prefetch_pass(d: &Dataset) -> Histogram<u64> {
+    let order: Vec<usize> = (0..d.frames.len()).collect();
+    let mut frames = Prefetcher::new(d.reader().expect("frame reader"), order, d.pixels(), 2);
+    frames.start();
+    let mut buf = vec![0u8; d.pixels()];
+    let mut h = Histogram::<u64>::new(3).unwrap();
+    for i in 0..d.frames.len() {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        let start = Instant::now();
+        if frames.take(i, &mut buf).is_ok() {
             h.record(start.elapsed().as_nanos() as u64).unwrap();
         }
     }
@@ -71,13 +90,17 @@ fn main() {
     let mut lens = d.clone();
     lens.calibration.distortion = [-0.2, 0.05, 0.0, 0.0, 0.0];
     let distorted = replay_pass(&lens);
+    let taken = prefetch_pass(&d);
+    let taken_lens = prefetch_pass(&lens);
     summary("file read (page cache)", &read);
     summary("replay read (as recorded)", &replay);
     summary("replay read, k1 = -0.2 lens", &distorted);
+    summary("source take, prefetched", &taken);
+    summary("source take, prefetched, lens", &taken_lens);
     let p99 = |h: &Histogram<u64>| h.value_at_quantile(0.99) as f64 / 1e6;
     println!(
-        "replay adds {:.3} ms at p99 ({:.3} ms with the lens); target at most 2 ms",
-        p99(&replay) - p99(&read),
-        p99(&distorted) - p99(&read)
+        "the source's take adds {:.3} ms at p99 over the file read ({:.3} ms with the lens); target at most 2 ms",
+        p99(&taken) - p99(&read),
+        p99(&taken_lens) - p99(&read)
     );
 }

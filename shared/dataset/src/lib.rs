@@ -28,6 +28,7 @@
 
 mod error;
 mod frames;
+mod prefetch;
 mod table;
 mod writer;
 
@@ -39,6 +40,7 @@ use serde::{Deserialize, Serialize};
 
 pub use error::DatasetError;
 pub use frames::{FrameReader, FrameRef};
+pub use prefetch::Prefetcher;
 pub use writer::DatasetWriter;
 
 use error::io;

@@ -1,0 +1,121 @@
+//! Frames decoded ahead of the flight: a thread of its own reads, decodes
+//! and undistorts the next frames the flight will send while the source
+//! waits for the current tick's command, so that a tick costs the source a
+//! copy of a ready frame, not a PNG decode. The thread blocks on its
+//! request channel and the source on the answer (no polling); a frame the
+//! source skipped (a realtime catch-up, a hand-over) is passed over.
+
+use std::collections::VecDeque;
+use std::sync::mpsc::{channel, Receiver, Sender};
+use std::thread::JoinHandle;
+
+use crate::{DatasetError, FrameReader};
+
+type Answer = (usize, Vec<u8>, Result<(), DatasetError>);
+
+/// Reads frames `order[..]` ahead, `depth` at a time.
+pub struct Prefetcher {
+    requests: Option<Sender<(usize, Vec<u8>)>>,
+    answers: Receiver<Answer>,
+    thread: Option<JoinHandle<()>>,
+    order: Vec<usize>,
+    next: usize,
+    pending: VecDeque<usize>,
+    spare: Vec<Vec<u8>>,
+    pixels: usize,
+    depth: usize,
+}
+
+impl Prefetcher {
+    /// Starts the reading thread over `reader`; `order` is the frames'
+    /// indices in the order the flight sends them, `pixels` a frame's size.
+    pub fn new(mut reader: FrameReader, order: Vec<usize>, pixels: usize, depth: usize) -> Self {
+        let (requests, work) = channel::<(usize, Vec<u8>)>();
+        let (done, answers) = channel::<Answer>();
+        let thread = std::thread::Builder::new()
+            .name("frame-prefetch".into())
+            .spawn(move || {
+                while let Ok((index, mut buf)) = work.recv() {
+                    let result = reader.read(index, &mut buf);
+                    if done.send((index, buf, result)).is_err() {
+                        break;
+                    }
+                }
+            })
+            .expect("the prefetch thread starts");
+        Self {
+            requests: Some(requests),
+            answers,
+            thread: Some(thread),
+            order,
+            next: 0,
+            pending: VecDeque::new(),
+            spare: Vec::new(),
+            pixels,
+            depth: depth.max(1),
+        }
+    }
+
+    fn request(&mut self, index: usize) {
+        let buf = self.spare.pop().unwrap_or_else(|| vec![0; self.pixels]);
+        if let Some(r) = &self.requests {
+            // The thread only stops when this side is dropped.
+            let _ = r.send((index, buf));
+        }
+        self.pending.push_back(index);
+    }
+
+    fn top_up(&mut self) {
+        while self.pending.len() < self.depth && self.next < self.order.len() {
+            let index = self.order[self.next];
+            self.next += 1;
+            self.request(index);
+        }
+    }
+
+    /// Starts reading the first frames now (before the flight needs them).
+    pub fn start(&mut self) {
+        self.top_up();
+    }
+
+    /// Frame `index` into `out` (`pixels` bytes), waiting for it if it is
+    /// not decoded yet; the frames before it still queued are passed over.
+    pub fn take(&mut self, index: usize, out: &mut [u8]) -> Result<(), DatasetError> {
+        if !self.pending.contains(&index) {
+            match self.order[self.next..].iter().position(|&i| i == index) {
+                // Ahead of what is queued: skip to it.
+                Some(p) => {
+                    self.next += p;
+                    self.top_up();
+                }
+                // Not in the flight's order (or passed already): ask for it alone.
+                None => self.request(index),
+            }
+        }
+        loop {
+            let Ok((got, buf, result)) = self.answers.recv() else {
+                return Err(DatasetError::OpenCv(
+                    "the frame prefetch thread stopped".into(),
+                ));
+            };
+            self.pending.retain(|&i| i != got);
+            if got == index {
+                let copied =
+                    result.map(|()| out[..self.pixels].copy_from_slice(&buf[..self.pixels]));
+                self.spare.push(buf);
+                self.top_up();
+                return copied;
+            }
+            self.spare.push(buf);
+        }
+    }
+}
+
+impl Drop for Prefetcher {
+    fn drop(&mut self) {
+        self.requests = None;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
