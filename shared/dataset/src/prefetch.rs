@@ -83,10 +83,10 @@ impl Prefetcher {
     pub fn take(&mut self, index: usize, out: &mut [u8]) -> Result<(), DatasetError> {
         if !self.pending.contains(&index) {
             match self.order[self.next..].iter().position(|&i| i == index) {
-                // Ahead of what is queued: skip to it.
+                // Ahead of what is queued: skip to it, ask for it now.
                 Some(p) => {
-                    self.next += p;
-                    self.top_up();
+                    self.next += p + 1;
+                    self.request(index);
                 }
                 // Not in the flight's order (or passed already): ask for it alone.
                 None => self.request(index),
