@@ -3,7 +3,8 @@
 //! (`replay = "DIR"`) gives that flight's fixes and estimates again; a lens
 //! with strong barrel distortion, undistorted on the way in, keeps the fix
 //! accuracy; a missing frame is a dropped frame, and a dataset without
-//! truth reports null accuracy with the latency figures intact.
+//! truth reports null accuracy with the latency figures intact; swapping or
+//! killing the replaying source leaves the flight unchanged.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -241,19 +242,35 @@ fn a_recorded_flight_replays_as_the_live_flight_and_through_a_distorted_lens() {
         dir.join("replay"),
         dir.join("replay-distorted"),
         dir.join("replay-holed"),
+        dir.join("replay-swapped"),
+    ];
+    let swaps = [
+        "--swap-at",
+        "source@30",
+        "--kill-at",
+        "source@60",
+        "--kill-at",
+        "features@70",
     ];
     let children: Vec<_> = [
-        (&recorded, &outs[0], "replay"),
-        (&distorted, &outs[1], "distorted"),
-        (&holed, &outs[2], "holed"),
+        (&recorded, &outs[0], "replay", &[][..]),
+        (&distorted, &outs[1], "distorted", &[][..]),
+        (&holed, &outs[2], "holed", &[][..]),
+        (&recorded, &outs[3], "swapped", &swaps[..]),
     ]
     .into_iter()
-    .map(|(data, out, name)| spawn(run(&scenario(&dir, name, Some(data)), out, name, seconds)))
+    .map(|(data, out, name, extra)| {
+        let mut cmd = run(&scenario(&dir, name, Some(data)), out, name, seconds);
+        cmd.args(extra);
+        spawn(cmd)
+    })
     .collect();
-    for (c, what) in children
-        .into_iter()
-        .zip(["replay", "distorted replay", "replay with a hole"])
-    {
+    for (c, what) in children.into_iter().zip([
+        "replay",
+        "distorted replay",
+        "replay with a hole",
+        "replay with swaps and kills",
+    ]) {
         succeed(c.wait_with_output().unwrap(), what);
     }
     let source_log = |out: &Path| {
@@ -285,6 +302,25 @@ fn a_recorded_flight_replays_as_the_live_flight_and_through_a_distorted_lens() {
         fixes += usize::from(x["fix_status"] == "0");
     }
     assert!(fixes >= 50, "the flight has fixes to compare ({fixes})");
+    // A swapped and a SIGKILLed replaying source (and a killed features
+    // stage) pick the recorded flight up where it was: the same text.
+    let s = trace(&outs[3]);
+    let columns = [
+        "tick",
+        "est_x",
+        "est_y",
+        "est_z",
+        "fix_status",
+        "fix_x",
+        "fix_y",
+        "fix_z",
+    ];
+    for (x, y) in b.iter().zip(&s) {
+        for k in columns {
+            assert_eq!(x[k], y[k], "tick {} {k} after swaps and kills", x["tick"]);
+        }
+    }
+    assert_eq!(s.len(), b.len());
     let (rl, rr) = (report(&live), report(&outs[0]));
     assert_eq!(rl["accuracy"]["fixes"], rr["accuracy"]["fixes"]);
     assert!(rr["accuracy"]["position_rmse_m"].is_number(), "{rr}");
