@@ -3,6 +3,7 @@
 
 pub mod bootstrap;
 pub mod evaluator;
+pub mod replay;
 pub mod report;
 pub mod run_cmd;
 pub mod scenario;

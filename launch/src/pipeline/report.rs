@@ -181,7 +181,7 @@ pub fn build(
             })
             .collect()
     };
-    let ticks_flown = trace.ticks.values().filter(|r| r.truth.is_some()).count() as u64;
+    let ticks_flown = trace.ticks.values().filter(|r| r.flown).count() as u64;
     // What realtime did to keep the tick: fixes the PKF applied after the
     // tick's estimate had gone out without them (a cumulative count each
     // instance inherits, so the largest is the run's), estimates published on

@@ -62,6 +62,8 @@ pub struct ScenarioFile {
     pub world_import: Option<super::bootstrap::WorldImport>,
     /// Options to build `map` with when it is missing.
     pub map_build: Option<super::bootstrap::MapBuild>,
+    /// Replay the recorded flight in this dataset folder (README, "Recorded flights").
+    pub replay: Option<PathBuf>,
 }
 
 impl ScenarioFile {
@@ -114,6 +116,8 @@ pub fn default_config() -> PipelineConfig {
         pkf_form: "range".into(),
         render_threads: 2,
         out: "out/run".into(),
+        replay: None,
+        record: None,
     }
 }
 
@@ -160,5 +164,9 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
         .reference()
         .with_context(|| format!("scenario {}", path.display()))?;
     c.ticks = (reference.duration() / c.dt).floor() as u64;
+    if let Some(dir) = f.replay {
+        super::replay::apply(&mut c, &dir)
+            .with_context(|| format!("scenario {}", path.display()))?;
+    }
     Ok(c)
 }
