@@ -8,3 +8,4 @@ pub mod scenario;
 pub mod stats_cmd;
 pub mod supervisor;
 pub mod swap_cmd;
+pub mod watchdog;

@@ -24,6 +24,7 @@ use super::evaluator::Trace;
 use super::report;
 use super::scenario::{resolve, ScenarioFile};
 use super::supervisor::{self, describe, StageProcess, STAGES};
+use super::watchdog::{self, Watchdog};
 
 /// `lodestar run`
 #[derive(Args, Clone, Debug)]
@@ -59,6 +60,11 @@ pub struct RunArgs {
     /// one input at a time at the nominal rate: the per-stage benchmark).
     #[arg(long)]
     pub paced: bool,
+    /// Stop the run (exit 1, report marked `stalled`) when no command for a
+    /// newer tick comes for this many seconds, or a swap or restart phase
+    /// does not end in it; the message names the stage waited on.
+    #[arg(long, default_value_t = 10.0)]
+    pub stall_timeout: f64,
     /// Build the world and the map first if they are missing.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub build_missing: bool,
@@ -115,6 +121,8 @@ struct Operation {
     stage: String,
     successor: StageProcess,
     phase: Phase,
+    /// When the phase began (the watchdog's clock for it).
+    phase_ns: u64,
     started_ns: u64,
     at_tick: u64,
     from: u32,
@@ -149,6 +157,12 @@ fn prepare(args: &RunArgs) -> Result<PipelineConfig> {
         bail!("--paced applies to --mode lockstep only");
     }
     config.paced = args.paced;
+    if !(args.stall_timeout.is_finite() && args.stall_timeout > 0.0) {
+        bail!(
+            "--stall-timeout {}: must be a positive number of seconds",
+            args.stall_timeout
+        );
+    }
     config.seed = args.seed;
     config.out =
         std::path::absolute(&args.out).with_context(|| format!("--out {}", args.out.display()))?;
@@ -343,7 +357,10 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
 
     // Start the stages downstream first, so nothing the source sends is missed.
     let started = now_ns();
+    // How long each stage took to come up: a successor may take as long.
+    let mut startup_ns: BTreeMap<String, u64> = BTreeMap::new();
     for stage in STAGES.iter().rev() {
+        let spawned = now_ns();
         let binary = supervisor::default_binary(stage)?;
         let p = supervisor::spawn(
             stage,
@@ -366,6 +383,7 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
             }
             drain(&mut trace, &mut stats, &mut metrics);
             if stats.contains_key(&(stage.to_string(), 0)) {
+                startup_ns.insert(stage.to_string(), now_ns() - spawned);
                 break;
             }
             let p = active.get_mut(*stage).expect("just started");
@@ -396,6 +414,9 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
 
     let mut interrupted = false;
     let mut finished_at: Option<u64> = None;
+    let stall_ns = (args.stall_timeout * 1e9) as u64;
+    let mut dog = Watchdog::new(stall_ns, now_ns());
+    let mut stalled: Option<(watchdog::Stall, String)> = None;
     let result: Result<()> = loop {
         let timeout = if op.is_some() || finished_at.is_some() {
             10
@@ -485,6 +506,7 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
                 o.kind = "restart";
                 o.cause = describe(&status);
                 o.phase = Phase::Starting;
+                o.phase_ns = now_ns();
                 continue;
             }
             if finished_at.is_some() {
@@ -549,6 +571,7 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
                         }
                     }
                     o.phase = Phase::HandingOver;
+                    o.phase_ns = now_ns();
                 }
                 Phase::HandingOver => {
                     let took_over = role == Some(Role::Active as u32);
@@ -589,10 +612,79 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
                             let _ = old.child.wait();
                         }
                         events.push(event);
+                        dog.reset(now_ns());
                     }
                 }
                 _ => {}
             }
+        }
+        // The watchdog: a swap or restart phase that does not end, or no progress.
+        let now = now_ns();
+        let stall = match op.as_ref() {
+            Some(o) => {
+                // A successor may take as long to come up as the first instance did, thrice.
+                let allowed = match o.phase {
+                    Phase::Starting => {
+                        stall_ns.max(3 * startup_ns.get(&o.stage).copied().unwrap_or(0))
+                    }
+                    Phase::HandingOver => stall_ns,
+                };
+                (now - o.phase_ns > allowed).then(|| {
+                    let missing = match o.phase {
+                        Phase::Starting => format!(
+                            "its successor (instance {}) did not come up in standby within {:.1} s",
+                            o.successor.instance,
+                            allowed as f64 / 1e9
+                        ),
+                        Phase::HandingOver => format!(
+                            "the {} to instance {} did not complete within {:.1} s",
+                            if o.kind == "swap" {
+                                "hand-over"
+                            } else {
+                                "take-over"
+                            },
+                            o.successor.instance,
+                            allowed as f64 / 1e9
+                        ),
+                    };
+                    // A swap's old instance, asked to hand over and still there, is the one waited on.
+                    let old = active
+                        .get(&o.stage)
+                        .filter(|_| matches!(o.phase, Phase::HandingOver) && o.kind == "swap");
+                    let (instance, pid) = old
+                        .map_or((o.successor.instance, o.successor.child.id()), |p| {
+                            (p.instance, p.child.id())
+                        });
+                    (
+                        watchdog::Stall {
+                            stage: o.stage.clone(),
+                            tick,
+                            missing,
+                        },
+                        Some(instance),
+                        pid,
+                    )
+                })
+            }
+            None if finished_at.is_none() => dog.check(&trace, now).map(|s| {
+                let p = active.get(&s.stage);
+                (s, p.map(|p| p.instance), p.map_or(0, |p| p.child.id()))
+            }),
+            None => None,
+        };
+        if let Some((s, instance, pid)) = stall {
+            let state = watchdog::process_state(pid).unwrap_or("gone");
+            let message = format!(
+                "run stalled at tick {}: waiting on {} (instance {}, pid {pid}, {state}): {}; no progress for {:.1} s (--stall-timeout)",
+                s.tick,
+                s.stage,
+                instance.map_or("?".into(), |i| i.to_string()),
+                s.missing,
+                args.stall_timeout
+            );
+            eprintln!("lodestar: {message}");
+            stalled = Some((s, message));
+            break Ok(());
         }
         if op.is_none() && finished_at.is_none() {
             if let Some(q) = queue.pop_front() {
@@ -625,6 +717,7 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
                             stage: q.stage,
                             successor,
                             phase: Phase::Starting,
+                            phase_ns: now_ns(),
                             started_ns: now_ns(),
                             at_tick: tick,
                             from,
@@ -664,7 +757,14 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
     stop_all(&mut active, &ports);
     result?;
     let wall_s = (now_ns() - flight_start) as f64 / 1e9;
-    let report = report::build(config, &args.cores, &trace, &events, wall_s)?;
+    let mut report = report::build(config, &args.cores, &trace, &events, wall_s)?;
+    report["stalled"] = match &stalled {
+        Some((s, message)) => serde_json::json!({
+            "stage": s.stage, "tick": s.tick, "missing": s.missing,
+            "timeout_s": args.stall_timeout, "message": message,
+        }),
+        None => serde_json::Value::Null,
+    };
     let path = config.out.join("report.json");
     std::fs::write(&path, serde_json::to_string_pretty(&report)?)
         .with_context(|| format!("cannot write {}", path.display()))?;
@@ -680,6 +780,9 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
             "lodestar: interrupted; partial report in {}",
             path.display()
         );
+    }
+    if let Some((_, message)) = stalled {
+        bail!("{message}; partial report in {}", path.display());
     }
     Ok(report::table(&report))
 }

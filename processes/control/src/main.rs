@@ -7,7 +7,9 @@ use anyhow::Result;
 use lodestar_control::TrackingController;
 use lodestar_flight::ReferenceTrajectory;
 use lodestar_messages::{Command, EstimateMsg, Stamp};
-use lodestar_stage::{main_of, now_ns, Context, Flow, Harness, Input, Output, Stage, Topic};
+use lodestar_stage::{
+    main_of, now_ns, Context, Flow, Harness, Input, Output, Stage, TickWindow, Topic,
+};
 use nalgebra::Vector3;
 
 struct Control {
@@ -18,6 +20,9 @@ struct Control {
     out: Output<Command>,
     last_tick: Option<u64>,
     last_command: Vector3<f64>,
+    /// The ticks believed: an estimate stamped far ahead would otherwise
+    /// make every later one look served already.
+    window: TickWindow,
 }
 
 impl Control {
@@ -36,13 +41,14 @@ impl Control {
             out: bus.output(Topic::Commands)?,
             last_tick: None,
             last_command: Vector3::zeros(),
+            window: TickWindow::new(&config),
         })
     }
 }
 
 impl Stage for Control {
     fn step(&mut self, ctx: &mut Context) -> Result<Flow> {
-        while let Some(sample) = self.estimates.next_valid(ctx.metrics) {
+        while let Some(sample) = self.estimates.next_within(&mut self.window, ctx.metrics) {
             let start = now_ns();
             let e = *sample.payload();
             drop(sample);
@@ -75,6 +81,7 @@ impl Stage for Control {
 
     fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()> {
         self.last_tick = last_tick;
+        self.window.resume_after(last_tick);
         if state.len() == 3 {
             self.last_command = Vector3::from_column_slice(state);
         }

@@ -13,7 +13,7 @@ use lodestar_messages::{CorrespondenceMsg, EstimateMsg, Matches, Stamp, MAX_CORR
 use lodestar_stage::bus::FrameInput;
 use lodestar_stage::prior::{pose_prior, Guide};
 use lodestar_stage::{
-    main_of, now_ns, Context, Flow, FrameSequence, Harness, Input, Output, Stage, Topic,
+    main_of, now_ns, Context, Flow, FrameSequence, Harness, Input, Output, Stage, TickWindow, Topic,
 };
 use lodestar_world::World;
 
@@ -32,6 +32,9 @@ struct Features {
     out: Output<Matches>,
     prior: Guide,
     sequence: FrameSequence,
+    /// The ticks believed, for frames and estimates alike: one stamped far
+    /// ahead would otherwise lock the frame sequence or the guide on it.
+    window: TickWindow,
     unguided: u64,
     scales: Vec<f64>,
 }
@@ -72,6 +75,7 @@ impl Features {
             out: bus.output(Topic::Matches)?,
             prior: Guide::new(h.config()),
             sequence: FrameSequence::new(config.frame_every),
+            window: TickWindow::new(&config),
             unguided: 0,
             scales: Vec::new(),
         })
@@ -80,8 +84,9 @@ impl Features {
 
 impl Stage for Features {
     fn step(&mut self, ctx: &mut Context) -> Result<Flow> {
-        self.prior.update(self.estimates.drain(ctx.metrics));
-        let Some(frame) = self.frames.latest(ctx.metrics) else {
+        self.prior
+            .update(self.estimates.drain_within(&mut self.window, ctx.metrics));
+        let Some(frame) = self.frames.latest_within(&mut self.window, ctx.metrics) else {
             return Ok(Flow::Continue);
         };
         let start = now_ns();
@@ -172,6 +177,7 @@ impl Stage for Features {
 
     fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()> {
         self.sequence.resume_after(last_tick);
+        self.window.resume_after(last_tick);
         self.prior.restore(state);
         Ok(())
     }

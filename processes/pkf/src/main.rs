@@ -13,7 +13,9 @@ use lodestar_filter::{
     Bearing, BearingFrame, BearingNoise, ElevationForm, Estimate, Pkf, Timeline,
 };
 use lodestar_messages::{EstimateMsg, Fix, FixStatus, Stamp, Tick};
-use lodestar_stage::{main_of, now_ns, Context, Flow, Harness, Input, Mode, Output, Stage, Topic};
+use lodestar_stage::{
+    main_of, now_ns, Context, Flow, Harness, Input, Mode, Output, Stage, TickWindow, Topic,
+};
 use nalgebra::{Matrix6, Vector3, Vector6};
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -22,6 +24,11 @@ use rand_distr::StandardNormal;
 const HISTORY: usize = 64;
 /// Realtime: publish the prediction alone once a fix is this late (fraction of a tick).
 const FIX_WAIT: f64 = 0.8;
+/// Most fixes kept for ticks not yet predicted to. A legitimate early fix is
+/// a tick or two ahead (its tick message is on another service), and only
+/// one fix a tick is ever applied, so one per tick of the tick window's lead
+/// is room to spare; past that the farthest ahead are dropped and counted.
+const EARLY_MAX: usize = lodestar_stage::window::AHEAD_TICKS as usize;
 
 /// The tick whose estimate is not out yet because its fix has not come.
 #[derive(Clone, Copy, Debug)]
@@ -39,8 +46,13 @@ struct PkfStage {
     ticks: Input<Tick>,
     fixes: Input<Fix>,
     out: Output<EstimateMsg>,
-    /// Fixes for ticks not yet predicted to (their tick message is still on its way).
+    /// Fixes for ticks not yet predicted to (their tick message is still on
+    /// its way): at most one a tick, at most [`EARLY_MAX`].
     early: Vec<Fix>,
+    /// The ticks this stage believes (ticks and fixes outside are rejected).
+    window: TickWindow,
+    /// Early fixes dropped: a second one for a tick, or past [`EARLY_MAX`].
+    early_dropped: u64,
     /// Ticks whose fix has been applied.
     applied: VecDeque<u64>,
     /// The last tick the predecessor published (its fixes are in the hand-over estimate).
@@ -97,6 +109,8 @@ impl PkfStage {
             fixes: bus.input(Topic::Fixes, 64)?,
             out: bus.output(Topic::Estimates)?,
             early: Vec::new(),
+            window: TickWindow::new(&config),
+            early_dropped: 0,
             applied: VecDeque::new(),
             predecessor_served: None,
             mode: config.mode,
@@ -236,12 +250,29 @@ impl PkfStage {
     }
 }
 
+impl PkfStage {
+    /// Keeps `early` bounded: the first fix of each tick (only one a tick is
+    /// ever applied), and of those the [`EARLY_MAX`] nearest the filter's
+    /// tick, the ones a legitimate early fix is among. Each drop is counted.
+    fn bound_early(&mut self, ctx: &mut Context) {
+        // `early` is in tick order, each tick's fixes in arrival order.
+        let before = self.early.len();
+        self.early.dedup_by_key(|f| f.stamp.tick);
+        self.early.truncate(EARLY_MAX);
+        let dropped = (before - self.early.len()) as u64;
+        if dropped > 0 {
+            self.early_dropped += dropped;
+            ctx.metrics.dropped(dropped);
+        }
+    }
+}
+
 impl Stage for PkfStage {
     fn step(&mut self, ctx: &mut Context) -> Result<Flow> {
-        let mut ticks = self.ticks.drain(ctx.metrics);
+        let mut ticks = self.ticks.drain_within(&mut self.window, ctx.metrics);
         ticks.sort_by_key(|t| t.stamp.tick);
         let mut fixes = std::mem::take(&mut self.early);
-        fixes.extend(self.fixes.drain(ctx.metrics));
+        fixes.extend(self.fixes.drain_within(&mut self.window, ctx.metrics));
         fixes.sort_by_key(|f| f.stamp.tick);
         // Interleave by tick: a fix is applied once its tick has been predicted to.
         let mut fi = 0;
@@ -259,6 +290,7 @@ impl Stage for PkfStage {
                 self.early.push(*f);
             }
         }
+        self.bound_early(ctx);
         if self.mode == Mode::Realtime {
             if let Some(w) = self.waiting {
                 if now_ns() >= w.capture_ns + self.fix_wait_ns {
@@ -299,6 +331,7 @@ impl Stage for PkfStage {
     }
 
     fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()> {
+        self.window.resume_after(last_tick);
         let Some(tick) = last_tick else {
             return Ok(()); // the predecessor had not started: start afresh
         };
@@ -343,6 +376,7 @@ impl Stage for PkfStage {
             "published_without_fix": self.published_without_fix,
             "bearings_accepted": self.bearings_accepted,
             "bearings_rejected": self.bearings_rejected,
+            "early_fixes_dropped": self.early_dropped,
         })
     }
 }

@@ -11,7 +11,7 @@ use lodestar_geometry::{
 use lodestar_messages::{BearingMsg, EstimateMsg, Fix, FixStatus, Matches, Stamp};
 use lodestar_stage::prior::{pose_prior, Guide};
 use lodestar_stage::{
-    main_of, now_ns, Context, Flow, FrameSequence, Harness, Input, Output, Stage, Topic,
+    main_of, now_ns, Context, Flow, FrameSequence, Harness, Input, Output, Stage, TickWindow, Topic,
 };
 use nalgebra::{Vector2, Vector3};
 
@@ -22,6 +22,9 @@ struct Ransac {
     out: Output<Fix>,
     prior: Guide,
     sequence: FrameSequence,
+    /// The ticks believed, for frames and estimates alike: one stamped far
+    /// ahead would otherwise lock the frame sequence or the guide on it.
+    window: TickWindow,
     by_status: [u64; 4],
 }
 
@@ -39,6 +42,7 @@ impl Ransac {
             out: bus.output(Topic::Fixes)?,
             prior: Guide::new(h.config()),
             sequence: FrameSequence::new(frame_every),
+            window: TickWindow::new(h.config()),
             by_status: [0; 4],
         })
     }
@@ -56,8 +60,9 @@ fn status_of(e: &PoseError) -> FixStatus {
 
 impl Stage for Ransac {
     fn step(&mut self, ctx: &mut Context) -> Result<Flow> {
-        self.prior.update(self.estimates.drain(ctx.metrics));
-        let Some(sample) = self.matches.latest(ctx.metrics) else {
+        self.prior
+            .update(self.estimates.drain_within(&mut self.window, ctx.metrics));
+        let Some(sample) = self.matches.latest_within(&mut self.window, ctx.metrics) else {
             return Ok(Flow::Continue);
         };
         let start = now_ns();
@@ -152,6 +157,7 @@ impl Stage for Ransac {
 
     fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()> {
         self.sequence.resume_after(last_tick);
+        self.window.resume_after(last_tick);
         self.prior.restore(state);
         Ok(())
     }

@@ -99,7 +99,7 @@ impl Source {
             resends: 0,
             sent_at_ns: 0,
             started: false,
-            frames: bus.frame_output((c.width * c.height) as usize)?,
+            frames: bus.frame_output(c.width as usize * c.height as usize)?,
             tick_out: bus.output(Topic::Ticks)?,
             truth_out: bus.output(Topic::Truth)?,
             commands: bus.input(Topic::Commands, 64)?,

@@ -82,6 +82,23 @@ pub enum Invalid {
         /// The field.
         field: &'static str,
     },
+    /// A tick further ahead of the ticks the receiver has seen than any
+    /// sender of the pipeline can be (see `lodestar_stage::window`).
+    TickAhead {
+        /// The field.
+        field: &'static str,
+    },
+    /// A tick further behind the ticks the receiver has seen than any
+    /// history, late fix or hand-over explains.
+    TickBehind {
+        /// The field.
+        field: &'static str,
+    },
+    /// A tick at or past the end of the flight (no sender ever reaches it).
+    TickPastEnd {
+        /// The field.
+        field: &'static str,
+    },
 }
 
 impl std::fmt::Display for Invalid {
@@ -97,6 +114,17 @@ impl std::fmt::Display for Invalid {
             } => write!(f, "{field} = {found} exceeds the capacity {capacity}"),
             Invalid::NotFinite { field } => write!(f, "{field} is not finite"),
             Invalid::OutOfRange { field } => write!(f, "{field} is out of range"),
+            // Fixed texts: the receiver counts rejections by reason, and a
+            // flood of bad ticks must not make a reason per value.
+            Invalid::TickAhead { field } => {
+                write!(f, "{field} is too far ahead of the ticks seen")
+            }
+            Invalid::TickBehind { field } => {
+                write!(f, "{field} is too far behind the ticks seen")
+            }
+            Invalid::TickPastEnd { field } => {
+                write!(f, "{field} is past the end of the flight")
+            }
         }
     }
 }

@@ -21,6 +21,7 @@ use lodestar_messages::{FrameHeader, Message};
 
 use crate::clock::now_ns;
 use crate::metrics::Metrics;
+use crate::window::TickWindow;
 
 /// The service type: inter-process, shared memory.
 pub type Svc = ipc::Service;
@@ -389,6 +390,49 @@ impl<T: Message> Input<T> {
         Some(newest)
     }
 
+    /// [`Input::next_valid`] whose tick is also inside `window`; a sample
+    /// outside it is rejected and counted under its own reason, one inside
+    /// moves the window on.
+    pub fn next_within(
+        &self,
+        window: &mut TickWindow,
+        metrics: &mut Metrics,
+    ) -> Option<Sample<Svc, T, ()>> {
+        loop {
+            let sample = self.next_valid(metrics)?;
+            let tick = sample.payload().stamp().tick;
+            match window.check("stamp.tick", tick) {
+                Ok(()) => {
+                    window.accept(tick);
+                    return Some(sample);
+                }
+                Err(why) => metrics.reject(&self.topic.path(), &why),
+            }
+        }
+    }
+
+    /// [`Input::drain`] through `window` ([`Input::next_within`]).
+    pub fn drain_within(&self, window: &mut TickWindow, metrics: &mut Metrics) -> Vec<T> {
+        let mut out = Vec::new();
+        while let Some(s) = self.next_within(window, metrics) {
+            out.push(*s.payload());
+        }
+        out
+    }
+
+    /// [`Input::latest`] through `window` ([`Input::next_within`]).
+    pub fn latest_within(
+        &self,
+        window: &mut TickWindow,
+        metrics: &mut Metrics,
+    ) -> Option<Sample<Svc, T, ()>> {
+        let mut newest = self.next_within(window, metrics)?;
+        while let Some(s) = self.next_within(window, metrics) {
+            newest = s;
+        }
+        Some(newest)
+    }
+
     /// The topic.
     pub fn topic(&self) -> &Topic {
         &self.topic
@@ -453,6 +497,24 @@ impl FrameInput {
     /// The newest valid frame waiting, if any (the stage counts what it
     /// skipped from the gap in ticks).
     pub fn latest(&self, metrics: &mut Metrics) -> Option<FrameRef> {
+        self.newest(None, metrics)
+    }
+
+    /// [`FrameInput::latest`] whose tick is also inside `window`; a frame
+    /// outside it is rejected and counted under its own reason.
+    pub fn latest_within(
+        &self,
+        window: &mut TickWindow,
+        metrics: &mut Metrics,
+    ) -> Option<FrameRef> {
+        self.newest(Some(window), metrics)
+    }
+
+    fn newest(
+        &self,
+        mut window: Option<&mut TickWindow>,
+        metrics: &mut Metrics,
+    ) -> Option<FrameRef> {
         let mut newest: Option<FrameRef> = None;
         loop {
             let sample = match self.subscriber.receive() {
@@ -464,7 +526,16 @@ impl FrameInput {
                 }
             };
             let header = *sample.user_header();
-            match header.validate_with_len(sample.payload().len()) {
+            let valid =
+                header
+                    .validate_with_len(sample.payload().len())
+                    .and_then(|()| match window.as_deref_mut() {
+                        Some(w) => w.check("frame.stamp.tick", header.stamp.tick).map(|()| {
+                            w.accept(header.stamp.tick);
+                        }),
+                        None => Ok(()),
+                    });
+            match valid {
                 Ok(()) => {
                     metrics.received(header.stamp.publish_ns);
                     newest = Some(sample);

@@ -5,6 +5,33 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context as _, Result};
 use serde::{Deserialize, Serialize};
 
+/// Largest image side, px: a frame is `width * height` bytes of shared memory.
+pub const MAX_IMAGE_SIDE: u32 = 16_384;
+/// Largest `frame_every`: the tick window gives every stage 8 frame periods of slack.
+pub const MAX_FRAME_EVERY: u32 = 1000;
+/// Largest world coordinate, m: a thousand kilometres from the local origin.
+const MAX_COORD: f64 = 1e6;
+/// Most render threads of the source.
+const MAX_RENDER_THREADS: usize = 256;
+
+/// `value` of `field` is finite and within `[lo, hi]` (`unit` for the message).
+fn within(field: &str, value: f64, lo: f64, hi: f64, unit: &str) -> Result<()> {
+    if value.is_finite() && (lo..=hi).contains(&value) {
+        Ok(())
+    } else {
+        bail!("{field} = {value}: must be a finite number within {lo}..={hi} {unit}")
+    }
+}
+
+/// `value` of `field` is finite, positive and at most `hi`.
+fn positive(field: &str, value: f64, hi: f64, unit: &str) -> Result<()> {
+    if value.is_finite() && value > 0.0 && value <= hi {
+        Ok(())
+    } else {
+        bail!("{field} = {value}: must be a positive finite number, at most {hi} {unit}")
+    }
+}
+
 /// How the source paces ticks (DESIGN.md's timing model).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -151,7 +178,11 @@ impl PipelineConfig {
         Ok(config)
     }
 
-    /// Checks ranges; the error names the field.
+    /// Checks that every number is finite and in a sensible range; the error
+    /// names the field as a scenario file spells it (`initial_sigma[2]`,
+    /// `camera.cx`, `areas[1]`), so a NaN or inf written in TOML is refused
+    /// before any stage starts instead of turning into NaN estimates that
+    /// every stage rejects.
     pub fn validate(&self) -> Result<()> {
         if self.run.is_empty()
             || !self
@@ -161,31 +192,67 @@ impl PipelineConfig {
         {
             bail!("run '{}': use letters, digits, '-' and '_'", self.run);
         }
-        if !(self.dt.is_finite() && self.dt > 0.0) {
-            bail!("dt = {}: must be a positive number of seconds", self.dt);
-        }
-        if self.frame_every == 0 {
-            bail!("frame_every must be at least 1");
+        // A tick of a millisecond to ten seconds: the stages' deadlines and
+        // the dynamics' Euler step both assume a tick of that order.
+        within("dt", self.dt, 1e-3, 10.0, "seconds")?;
+        if !(1..=MAX_FRAME_EVERY).contains(&self.frame_every) {
+            bail!(
+                "frame_every = {}: must be within 1..={MAX_FRAME_EVERY}",
+                self.frame_every
+            );
         }
         if self.waypoints.len() < 2 {
             bail!("waypoints: need at least two");
         }
-        if self.waypoints.iter().flatten().any(|v| !v.is_finite()) {
-            bail!("waypoints: every coordinate must be a finite number");
+        for (i, w) in self.waypoints.iter().enumerate() {
+            for (j, v) in w.iter().enumerate() {
+                within(
+                    &format!("waypoints[{i}][{j}]"),
+                    *v,
+                    -MAX_COORD,
+                    MAX_COORD,
+                    "m",
+                )?;
+            }
         }
-        if !(self.speed.is_finite() && self.speed > 0.0) {
-            bail!("speed = {}: must be positive", self.speed);
+        for (i, a) in self.areas.iter().enumerate() {
+            for (j, v) in a.iter().enumerate() {
+                within(&format!("areas[{i}][{j}]"), *v, -MAX_COORD, MAX_COORD, "m")?;
+            }
+            if !(a[0] < a[2] && a[1] < a[3]) {
+                bail!("areas[{i}] = {a:?}: must be [x0, y0, x1, y1] with x0 < x1 and y0 < y1");
+            }
         }
-        if self
-            .accel_limits
-            .iter()
-            .any(|a| !(a.is_finite() && *a > 0.0))
-        {
-            bail!("accel_limits: both must be positive");
+        positive("speed", self.speed, 1000.0, "m/s")?;
+        within(
+            "perturbation_sigma",
+            self.perturbation_sigma,
+            0.0,
+            100.0,
+            "m/s",
+        )?;
+        for (i, a) in self.accel_limits.iter().enumerate() {
+            positive(&format!("accel_limits[{i}]"), *a, 1000.0, "m/s²")?;
+        }
+        for (i, s) in self.initial_sigma.iter().enumerate() {
+            let unit = if i < 3 { "m" } else { "m/s" };
+            positive(&format!("initial_sigma[{i}]"), *s, 1e5, unit)?;
         }
         let c = &self.camera;
-        if c.width == 0 || c.height == 0 || !(c.fx > 0.0 && c.fy > 0.0) {
-            bail!("camera: width, height, fx and fy must be positive");
+        for (name, v) in [("camera.width", c.width), ("camera.height", c.height)] {
+            if !(1..=MAX_IMAGE_SIDE).contains(&v) {
+                bail!("{name} = {v}: must be within 1..={MAX_IMAGE_SIDE} px");
+            }
+        }
+        positive("camera.fx", c.fx, 1e6, "px")?;
+        positive("camera.fy", c.fy, 1e6, "px")?;
+        // The principal point lies on the image.
+        within("camera.cx", c.cx, 0.0, f64::from(c.width), "px")?;
+        within("camera.cy", c.cy, 0.0, f64::from(c.height), "px")?;
+        // The prior caps the attitude uncertainty at 0.5 rad; a jitter beyond it is no camera mount.
+        within("camera.attitude_sigma", c.attitude_sigma, 0.0, 0.5, "rad")?;
+        if self.max_features == 0 {
+            bail!("max_features must be at least 1");
         }
         if self.max_bearings == 0 || self.max_bearings > lodestar_messages::MAX_BEARINGS {
             bail!(
@@ -194,18 +261,26 @@ impl PipelineConfig {
                 lodestar_messages::MAX_BEARINGS
             );
         }
-        if !(self.bearing_sigma_scale.is_finite() && self.bearing_sigma_scale >= 1.0) {
+        if !(self.bearing_sigma_scale.is_finite()
+            && (1.0..=1000.0).contains(&self.bearing_sigma_scale))
+        {
             bail!(
-                "bearing_sigma_scale = {}: must be at least 1",
+                "bearing_sigma_scale = {}: must be within 1..=1000",
                 self.bearing_sigma_scale
             );
         }
         if !matches!(self.pkf_form.as_str(), "range" | "paper") {
             bail!("pkf_form '{}': expected range or paper", self.pkf_form);
         }
-        let positive = |v: f64| v.is_finite() && v > 0.0;
-        if !positive(self.pixel_sigma) || !self.landmark_sigma.iter().all(|s| positive(*s)) {
-            bail!("pixel_sigma and landmark_sigma must be positive");
+        positive("pixel_sigma", self.pixel_sigma, 1000.0, "px")?;
+        for (i, s) in self.landmark_sigma.iter().enumerate() {
+            positive(&format!("landmark_sigma[{i}]"), *s, 1e4, "m")?;
+        }
+        if !(1..=MAX_RENDER_THREADS).contains(&self.render_threads) {
+            bail!(
+                "render_threads = {}: must be within 1..={MAX_RENDER_THREADS}",
+                self.render_threads
+            );
         }
         Ok(())
     }

@@ -11,6 +11,7 @@ pub mod harness;
 pub mod metrics;
 pub mod prior;
 pub mod sequence;
+pub mod window;
 
 pub use bus::{Bus, FrameInput, FrameOutput, Input, Output, Topic};
 pub use clock::now_ns;
@@ -18,3 +19,4 @@ pub use config::{CameraConfig, Mode, PipelineConfig};
 pub use harness::{main_of, Context, Flow, Harness, Stage, StageArgs};
 pub use metrics::{Metrics, StageRecord};
 pub use sequence::FrameSequence;
+pub use window::TickWindow;

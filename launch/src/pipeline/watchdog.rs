@@ -1,0 +1,202 @@
+//! The launcher's progress watchdog: a run whose control loop makes no
+//! progress for `--stall-timeout` seconds is stopped, and the message names
+//! the stage that has not served the tick everyone waits for.
+//!
+//! Progress is a command for a newer tick: every tick's chain (frame ->
+//! matches -> fix -> estimate -> command) ends in one, in lockstep and in
+//! realtime alike (in realtime the PKF publishes the prediction when a fix is
+//! late, so only a stalled PKF, control or source stops the commands). The
+//! source's lockstep resends repeat the same tick and are no progress.
+
+use super::evaluator::Trace;
+
+/// Why the run is stalled.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Stall {
+    /// The stage waited on.
+    pub stage: String,
+    /// The tick it has not served.
+    pub tick: u64,
+    /// What is missing, in words.
+    pub missing: String,
+}
+
+/// Watches the newest commanded tick.
+#[derive(Clone, Debug)]
+pub struct Watchdog {
+    timeout_ns: u64,
+    /// Newest tick, at most the source's current one, that got a command.
+    commanded: Option<u64>,
+    since_ns: u64,
+}
+
+impl Watchdog {
+    /// A watchdog that fires after `timeout_ns` without progress, counted from `now_ns`.
+    pub fn new(timeout_ns: u64, now_ns: u64) -> Self {
+        Self {
+            timeout_ns,
+            commanded: None,
+            since_ns: now_ns,
+        }
+    }
+
+    /// Starts the clock again (after a swap or restart, which has its own timeout).
+    pub fn reset(&mut self, now_ns: u64) {
+        self.since_ns = now_ns;
+    }
+
+    /// The stall, once there has been no progress for the timeout.
+    pub fn check(&mut self, trace: &Trace, now_ns: u64) -> Option<Stall> {
+        // Commands for ticks the source has not reached are not believed (the
+        // launcher's trace takes any well-formed message).
+        let current = trace.current_tick();
+        let from = self.commanded.map_or(0, |c| c + 1);
+        if from <= current {
+            if let Some((&k, _)) = trace
+                .ticks
+                .range(from..=current)
+                .rev()
+                .find(|(_, r)| r.commanded)
+            {
+                self.commanded = Some(k);
+                self.since_ns = now_ns;
+            }
+        }
+        if now_ns.saturating_sub(self.since_ns) < self.timeout_ns {
+            return None;
+        }
+        Some(diagnose(trace, self.commanded.map_or(0, |c| c + 1)))
+    }
+}
+
+/// The first stage of `tick`'s chain that has not served it.
+pub fn diagnose(trace: &Trace, tick: u64) -> Stall {
+    let stall = |stage: &str, missing: String| Stall {
+        stage: stage.into(),
+        tick,
+        missing,
+    };
+    let record = trace.ticks.get(&tick).filter(|r| r.truth.is_some());
+    let Some(r) = record else {
+        return stall("source", format!("tick {tick} was never published"));
+    };
+    if r.estimate.is_none() {
+        if r.has_frame {
+            if trace.last_matches_tick.is_none_or(|m| m < tick) {
+                return stall(
+                    "features",
+                    format!("no matches for the frame of tick {tick}"),
+                );
+            }
+            if r.fix.is_none() {
+                return stall("ransac", format!("no fix for the frame of tick {tick}"));
+            }
+        }
+        return stall("pkf", format!("no estimate for tick {tick}"));
+    }
+    if !r.commanded {
+        return stall("control", format!("no command for tick {tick}"));
+    }
+    stall("source", format!("tick {} was never published", tick + 1))
+}
+
+/// The state letter of process `pid` in words (`/proc/PID/stat`), if it can be read.
+pub fn process_state(pid: u32) -> Option<&'static str> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The state follows the command name, which is in parentheses and may hold spaces.
+    let state = stat.rsplit_once(')')?.1.split_whitespace().next()?;
+    Some(match state {
+        "R" => "running",
+        "S" => "sleeping",
+        "D" => "in uninterruptible wait",
+        "T" | "t" => "stopped",
+        "Z" => "a zombie",
+        _ => "in an unusual state",
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lodestar_messages::{Command, EstimateMsg, Fix, Stamp, Tick, Truth};
+
+    fn flown(trace: &mut Trace, tick: u64, upto: &str) {
+        trace.truth(&Truth {
+            stamp: Stamp::new(0, tick, 0),
+            ..Default::default()
+        });
+        trace.tick(&Tick {
+            stamp: Stamp::new(0, tick, 0),
+            has_frame: 1,
+            ..Default::default()
+        });
+        let chain = ["features", "ransac", "pkf", "control"];
+        let n = chain.iter().position(|s| *s == upto).unwrap_or(chain.len());
+        if n > 0 {
+            trace.last_matches_tick = Some(tick);
+        }
+        if n > 1 {
+            trace.fix(&Fix {
+                stamp: Stamp::new(0, tick, 0),
+                ..Default::default()
+            });
+        }
+        if n > 2 {
+            trace.estimate(&EstimateMsg {
+                stamp: Stamp::new(0, tick, 0),
+                ..Default::default()
+            });
+        }
+        if n > 3 {
+            trace.command(&Command {
+                stamp: Stamp::new(0, tick, 0),
+                ..Default::default()
+            });
+        }
+    }
+
+    #[test]
+    fn the_stall_names_the_first_stage_that_has_not_served_the_tick() {
+        for stage in ["features", "ransac", "pkf", "control"] {
+            let mut trace = Trace::default();
+            flown(&mut trace, 0, "all");
+            flown(&mut trace, 1, stage);
+            let mut w = Watchdog::new(1000, 0);
+            assert_eq!(w.check(&trace, 0), None, "tick 0 commanded at 0");
+            assert_eq!(w.check(&trace, 999), None, "not yet");
+            let s = w.check(&trace, 1000).expect("stalled");
+            assert_eq!((s.stage.as_str(), s.tick), (stage, 1), "{s:?}");
+        }
+        // Everything served: the source has not published the next tick.
+        let mut trace = Trace::default();
+        flown(&mut trace, 0, "all");
+        let mut w = Watchdog::new(10, 0);
+        assert_eq!(w.check(&trace, 0), None);
+        let s = w.check(&trace, 10).unwrap();
+        assert_eq!((s.stage.as_str(), s.tick), ("source", 1));
+    }
+
+    #[test]
+    fn a_newer_command_is_progress_and_a_command_from_the_future_is_not() {
+        let mut trace = Trace::default();
+        flown(&mut trace, 0, "all");
+        let mut w = Watchdog::new(1000, 0);
+        assert_eq!(w.check(&trace, 500), None);
+        flown(&mut trace, 1, "all");
+        assert_eq!(w.check(&trace, 1400), None, "tick 1 commanded at 1400");
+        // A command stamped with a tick the source never reached.
+        trace.command(&Command {
+            stamp: Stamp::new(0, 1 << 60, 0),
+            ..Default::default()
+        });
+        flown(&mut trace, 2, "pkf");
+        assert_eq!(w.check(&trace, 2000), None);
+        let s = w.check(&trace, 2400).expect("stalled at tick 2");
+        assert_eq!((s.stage.as_str(), s.tick), ("pkf", 2));
+    }
+
+    #[test]
+    fn a_running_process_reads_as_running() {
+        assert_eq!(process_state(std::process::id()), Some("running"));
+    }
+}
