@@ -752,6 +752,12 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
     drain(&mut trace, &mut stats, &mut metrics);
     if let Some(mut o) = op.take() {
         o.successor.signal(libc::SIGTERM);
+        // A stopped (or wedged) successor ignores SIGTERM: SIGKILL after 3 s.
+        let deadline = now_ns() + 3_000_000_000;
+        while o.successor.exited().is_none() && now_ns() < deadline {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        o.successor.signal(libc::SIGKILL);
         let _ = o.successor.child.wait();
     }
     stop_all(&mut active, &ports);

@@ -53,6 +53,8 @@ struct PkfStage {
     window: TickWindow,
     /// Early fixes dropped: a second one for a tick, or past [`EARLY_MAX`].
     early_dropped: u64,
+    /// Most early fixes kept between two steps.
+    early_peak: usize,
     /// Ticks whose fix has been applied.
     applied: VecDeque<u64>,
     /// The last tick the predecessor published (its fixes are in the hand-over estimate).
@@ -111,6 +113,7 @@ impl PkfStage {
             early: Vec::new(),
             window: TickWindow::new(&config),
             early_dropped: 0,
+            early_peak: 0,
             applied: VecDeque::new(),
             predecessor_served: None,
             mode: config.mode,
@@ -291,6 +294,7 @@ impl Stage for PkfStage {
             }
         }
         self.bound_early(ctx);
+        self.early_peak = self.early_peak.max(self.early.len());
         if self.mode == Mode::Realtime {
             if let Some(w) = self.waiting {
                 if now_ns() >= w.capture_ns + self.fix_wait_ns {
@@ -377,6 +381,7 @@ impl Stage for PkfStage {
             "bearings_accepted": self.bearings_accepted,
             "bearings_rejected": self.bearings_rejected,
             "early_fixes_dropped": self.early_dropped,
+            "early_fixes_peak": self.early_peak,
         })
     }
 }

@@ -114,7 +114,10 @@ impl Guide {
         }
     }
 
-    /// Takes the newest of `estimates`.
+    /// Takes the newest of `estimates`. Feed it through the stage's
+    /// [`crate::TickWindow`] (`Input::drain_within`): an estimate stamped far
+    /// ahead would otherwise stay the newest for good and the guide would
+    /// never move again.
     pub fn update(&mut self, estimates: impl IntoIterator<Item = EstimateMsg>) {
         for e in estimates {
             if self.estimate.is_none_or(|p| e.stamp.tick >= p.stamp.tick) {

@@ -5,7 +5,9 @@ use crate::metrics::Metrics;
 /// Tracks the last frame tick a stage served: a frame it has served already
 /// (a lockstep resend, history delivered after a hand-over) is skipped, and
 /// frames it never saw (overwritten in a latest-only buffer) are counted as
-/// dropped from the gap in ticks.
+/// dropped from the gap in ticks. Its ticks must come through the stage's
+/// [`crate::TickWindow`] (`latest_within`): one frame stamped far ahead would
+/// otherwise make every later frame look served already.
 #[derive(Clone, Copy, Debug)]
 pub struct FrameSequence {
     last: Option<u64>,
