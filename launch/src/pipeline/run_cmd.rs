@@ -136,6 +136,9 @@ struct Ports {
     reply: Output<LauncherRequest>,
 }
 
+/// Longest a stage may take to come up (load the world and the map).
+const STARTUP_NS: u64 = 300_000_000_000;
+
 /// Runs the command.
 pub fn run(args: &RunArgs) -> Result<()> {
     let config = prepare(args)?;
@@ -395,7 +398,7 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
                     describe(&status)
                 );
             }
-            if now_ns() - started > 300_000_000_000 {
+            if now_ns() - started > STARTUP_NS {
                 stop_all(&mut active, &ports);
                 bail!("stage {stage} did not start within 300 s");
             }
@@ -415,7 +418,8 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
     let mut interrupted = false;
     let mut finished_at: Option<u64> = None;
     let stall_ns = (args.stall_timeout * 1e9) as u64;
-    let mut dog = Watchdog::new(stall_ns, now_ns());
+    // The source loads the world before its first tick: the stages' start-up bound.
+    let mut dog = Watchdog::new(stall_ns, STARTUP_NS, now_ns());
     let mut stalled: Option<(watchdog::Stall, String)> = None;
     let result: Result<()> = loop {
         let timeout = if op.is_some() || finished_at.is_some() {

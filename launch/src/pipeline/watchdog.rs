@@ -25,16 +25,20 @@ pub struct Stall {
 #[derive(Clone, Debug)]
 pub struct Watchdog {
     timeout_ns: u64,
+    /// Allowed before the source's first tick (it loads the world first).
+    startup_ns: u64,
     /// Newest tick, at most the source's current one, that got a command.
     commanded: Option<u64>,
     since_ns: u64,
 }
 
 impl Watchdog {
-    /// A watchdog that fires after `timeout_ns` without progress, counted from `now_ns`.
-    pub fn new(timeout_ns: u64, now_ns: u64) -> Self {
+    /// A watchdog that fires after `timeout_ns` without progress, counted
+    /// from `now_ns`; until the source's first tick, after `startup_ns`.
+    pub fn new(timeout_ns: u64, startup_ns: u64, now_ns: u64) -> Self {
         Self {
             timeout_ns,
+            startup_ns: startup_ns.max(timeout_ns),
             commanded: None,
             since_ns: now_ns,
         }
@@ -62,7 +66,12 @@ impl Watchdog {
                 self.since_ns = now_ns;
             }
         }
-        if now_ns.saturating_sub(self.since_ns) < self.timeout_ns {
+        let allowed = if trace.last_truth.is_none() {
+            self.startup_ns
+        } else {
+            self.timeout_ns
+        };
+        if now_ns.saturating_sub(self.since_ns) < allowed {
             return None;
         }
         Some(diagnose(trace, self.commanded.map_or(0, |c| c + 1)))
@@ -161,7 +170,7 @@ mod tests {
             let mut trace = Trace::default();
             flown(&mut trace, 0, "all");
             flown(&mut trace, 1, stage);
-            let mut w = Watchdog::new(1000, 0);
+            let mut w = Watchdog::new(1000, 0, 0);
             assert_eq!(w.check(&trace, 0), None, "tick 0 commanded at 0");
             assert_eq!(w.check(&trace, 999), None, "not yet");
             let s = w.check(&trace, 1000).expect("stalled");
@@ -170,7 +179,7 @@ mod tests {
         // Everything served: the source has not published the next tick.
         let mut trace = Trace::default();
         flown(&mut trace, 0, "all");
-        let mut w = Watchdog::new(10, 0);
+        let mut w = Watchdog::new(10, 0, 0);
         assert_eq!(w.check(&trace, 0), None);
         let s = w.check(&trace, 10).unwrap();
         assert_eq!((s.stage.as_str(), s.tick), ("source", 1));
@@ -180,7 +189,7 @@ mod tests {
     fn a_newer_command_is_progress_and_a_command_from_the_future_is_not() {
         let mut trace = Trace::default();
         flown(&mut trace, 0, "all");
-        let mut w = Watchdog::new(1000, 0);
+        let mut w = Watchdog::new(1000, 0, 0);
         assert_eq!(w.check(&trace, 500), None);
         flown(&mut trace, 1, "all");
         assert_eq!(w.check(&trace, 1400), None, "tick 1 commanded at 1400");
@@ -193,6 +202,18 @@ mod tests {
         assert_eq!(w.check(&trace, 2000), None);
         let s = w.check(&trace, 2400).expect("stalled at tick 2");
         assert_eq!((s.stage.as_str(), s.tick), ("pkf", 2));
+    }
+
+    #[test]
+    fn the_source_has_the_start_up_allowance_for_its_first_tick() {
+        let mut w = Watchdog::new(10, 1000, 0);
+        let mut trace = Trace::default();
+        assert_eq!(w.check(&trace, 999), None, "still loading the world");
+        let s = w.check(&trace, 1000).expect("never started");
+        assert_eq!((s.stage.as_str(), s.tick), ("source", 0));
+        flown(&mut trace, 0, "pkf");
+        let mut w = Watchdog::new(10, 1000, 0);
+        assert_eq!(w.check(&trace, 10).map(|s| s.stage), Some("pkf".into()));
     }
 
     #[test]
