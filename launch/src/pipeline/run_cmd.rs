@@ -376,6 +376,8 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
         )?;
         active.insert(stage.to_string(), p);
         if *stage == "source" {
+            // Its start-up ends with its first tick (below).
+            startup_ns.insert(stage.to_string(), spawned);
             break;
         }
         // Wait for its first stats: it has attached every port.
@@ -418,6 +420,7 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
     let mut interrupted = false;
     let mut finished_at: Option<u64> = None;
     let stall_ns = (args.stall_timeout * 1e9) as u64;
+    let mut source_spawned = startup_ns.remove("source");
     // The source loads the world before its first tick: the stages' start-up bound.
     let mut dog = Watchdog::new(stall_ns, STARTUP_NS, now_ns());
     let mut stalled: Option<(watchdog::Stall, String)> = None;
@@ -437,6 +440,11 @@ fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
         }
         drain(&mut trace, &mut stats, &mut metrics);
         let tick = trace.current_tick();
+        if trace.last_truth.is_some() {
+            if let Some(at) = source_spawned.take() {
+                startup_ns.insert("source".into(), now_ns() - at);
+            }
+        }
 
         // Requests from `lodestar swap`.
         for req in subs.launcher.drain(&mut metrics) {

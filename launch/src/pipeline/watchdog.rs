@@ -7,6 +7,12 @@
 //! realtime alike (in realtime the PKF publishes the prediction when a fix is
 //! late, so only a stalled PKF, control or source stops the commands). The
 //! source's lockstep resends repeat the same tick and are no progress.
+//!
+//! The timeout holds once the run has made progress: before the first
+//! command, and again after a swap or restart until the next one, the first
+//! input of a fresh process pays for its warm-up (the source loads the world,
+//! the first frame faults the map in), which under load takes longer than
+//! any tick later on; the stages' start-up bound applies then.
 
 use super::evaluator::Trace;
 
@@ -25,8 +31,10 @@ pub struct Stall {
 #[derive(Clone, Debug)]
 pub struct Watchdog {
     timeout_ns: u64,
-    /// Allowed before the source's first tick (it loads the world first).
+    /// Allowed until the first progress (fresh processes warm up).
     startup_ns: u64,
+    /// Progress has been seen since the start or the last reset.
+    armed: bool,
     /// Newest tick, at most the source's current one, that got a command.
     commanded: Option<u64>,
     since_ns: u64,
@@ -34,19 +42,22 @@ pub struct Watchdog {
 
 impl Watchdog {
     /// A watchdog that fires after `timeout_ns` without progress, counted
-    /// from `now_ns`; until the source's first tick, after `startup_ns`.
+    /// from `now_ns`; until the first progress, after `startup_ns`.
     pub fn new(timeout_ns: u64, startup_ns: u64, now_ns: u64) -> Self {
         Self {
             timeout_ns,
             startup_ns: startup_ns.max(timeout_ns),
+            armed: false,
             commanded: None,
             since_ns: now_ns,
         }
     }
 
-    /// Starts the clock again (after a swap or restart, which has its own timeout).
+    /// Starts the clock again, with the start-up allowance until the next
+    /// progress (after a swap or restart, which has its own timeout).
     pub fn reset(&mut self, now_ns: u64) {
         self.since_ns = now_ns;
+        self.armed = false;
     }
 
     /// The stall, once there has been no progress for the timeout.
@@ -64,12 +75,13 @@ impl Watchdog {
             {
                 self.commanded = Some(k);
                 self.since_ns = now_ns;
+                self.armed = true;
             }
         }
-        let allowed = if trace.last_truth.is_none() {
-            self.startup_ns
-        } else {
+        let allowed = if self.armed {
             self.timeout_ns
+        } else {
+            self.startup_ns
         };
         if now_ns.saturating_sub(self.since_ns) < allowed {
             return None;
@@ -205,7 +217,7 @@ mod tests {
     }
 
     #[test]
-    fn the_source_has_the_start_up_allowance_for_its_first_tick() {
+    fn until_the_first_command_and_after_a_reset_the_start_up_allowance_holds() {
         let mut w = Watchdog::new(10, 1000, 0);
         let mut trace = Trace::default();
         assert_eq!(w.check(&trace, 999), None, "still loading the world");
@@ -213,11 +225,38 @@ mod tests {
         assert_eq!((s.stage.as_str(), s.tick), ("source", 0));
         flown(&mut trace, 0, "pkf");
         let mut w = Watchdog::new(10, 1000, 0);
-        assert_eq!(w.check(&trace, 10).map(|s| s.stage), Some("pkf".into()));
+        assert_eq!(w.check(&trace, 999), None, "the first frame warms up");
+        assert_eq!(w.check(&trace, 1000).map(|s| s.stage), Some("pkf".into()));
+        // Armed by a command; a reset (a swap done) disarms it until the next one.
+        let mut trace = Trace::default();
+        flown(&mut trace, 0, "all");
+        flown(&mut trace, 1, "ransac");
+        let mut w = Watchdog::new(10, 1000, 0);
+        assert_eq!(w.check(&trace, 5), None);
+        assert_eq!(w.check(&trace, 15).map(|s| s.stage), Some("ransac".into()));
+        w.reset(15);
+        assert_eq!(w.check(&trace, 500), None);
+        assert!(w.check(&trace, 1015).is_some());
     }
 
     #[test]
-    fn a_running_process_reads_as_running() {
-        assert_eq!(process_state(std::process::id()), Some("running"));
+    fn a_stopped_process_reads_as_stopped() {
+        let mut child = std::process::Command::new("sleep")
+            .arg("30")
+            .spawn()
+            .expect("sleep starts");
+        let pid = child.id();
+        assert_eq!(process_state(pid), Some("sleeping"));
+        // SAFETY: kill(2) on the child this test started.
+        unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+        // The stop takes effect asynchronously: up to a second.
+        let stopped = (0..100).any(|_| {
+            std::thread::sleep(std::time::Duration::from_millis(10));
+            process_state(pid) == Some("stopped")
+        });
+        let _ = child.kill();
+        let _ = child.wait();
+        assert!(stopped, "{:?}", process_state(pid));
+        assert_eq!(process_state(pid), None, "gone");
     }
 }
