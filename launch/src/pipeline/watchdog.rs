@@ -246,7 +246,8 @@ mod tests {
             .spawn()
             .expect("sleep starts");
         let pid = child.id();
-        assert_eq!(process_state(pid), Some("sleeping"));
+        // Running or asleep, depending on how far it got; never stopped yet.
+        assert!(matches!(process_state(pid), Some("running" | "sleeping")));
         // SAFETY: kill(2) on the child this test started.
         unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
         // The stop takes effect asynchronously: up to a second.
