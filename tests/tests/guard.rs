@@ -417,3 +417,49 @@ fn a_stopped_stage_ends_a_lockstep_run_naming_it_within_the_stall_timeout() {
         "what it had is written: {r}"
     );
 }
+
+#[test]
+fn a_swap_whose_successor_never_comes_up_ends_the_run_naming_the_stage() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = scratch("swap-stall");
+    let scenario = default_scenario(&dir);
+    let out = dir.join("out");
+    let run = run_name("swapstall");
+    // A "stage binary" that starts and never attaches: exec keeps one pid for the launcher's signals.
+    let mute = dir.join("mute-stage.sh");
+    std::fs::write(&mute, "#!/bin/sh\nexec sleep 120\n").unwrap();
+    std::fs::set_permissions(&mute, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let mut child = lockstep(&scenario, &out, &run, 60.0, &["--stall-timeout", "2"]);
+    wait_for_tick(&run, 20, &mut child);
+    let asked = Instant::now();
+    // The answer never comes; the launcher's own watchdog is what is tested.
+    let _ = lodestar(&[
+        "swap",
+        "pkf",
+        "--run",
+        &run,
+        "--binary",
+        mute.to_str().unwrap(),
+        "--timeout",
+        "1",
+    ]);
+    // 2 s (or thrice the PKF's start-up, well under a second) for the
+    // successor to come up, then the stop and the report: 30 s bounds it.
+    let (output, _) = wait_bounded(child, Duration::from_secs(30), &[]);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success(),
+        "a stalled swap must fail the run:\n{stderr}"
+    );
+    assert!(
+        stderr.contains("waiting on pkf") && stderr.contains("did not come up in standby"),
+        "the message does not name the swap of pkf:\n{stderr}"
+    );
+    assert!(
+        asked.elapsed() >= Duration::from_secs(2),
+        "{:?}",
+        asked.elapsed()
+    );
+    let r = report(&out);
+    assert_eq!(r["stalled"]["stage"], "pkf", "{r}");
+}
