@@ -79,8 +79,12 @@ fn run_name(test: &str) -> String {
     format!("g{}-{test}", std::process::id())
 }
 
+/// `lodestar run` in lockstep, in its own process group (so that a test that
+/// gives up can kill the launcher and every stage at once).
 fn lockstep(scenario: &Path, out: &Path, run: &str, seconds: f64, extra: &[&str]) -> Child {
+    use std::os::unix::process::CommandExt;
     Command::new(binary("lodestar"))
+        .process_group(0)
         .args(["run", "--mode", "lockstep", "--seed", "1", "--duration"])
         .arg(seconds.to_string())
         .arg("--scenario")
@@ -128,7 +132,8 @@ fn wait_for_tick(run: &str, tick: u64, child: &mut Child) -> u64 {
     }
 }
 
-/// Waits for `child` at most `limit`; on time-out kills it (and `also`) and panics.
+/// Waits for `child` at most `limit`; on time-out kills its process group
+/// (and `also`) and panics.
 fn wait_bounded(mut child: Child, limit: Duration, also: &[u32]) -> (Output, Duration) {
     let start = Instant::now();
     loop {
@@ -136,7 +141,8 @@ fn wait_bounded(mut child: Child, limit: Duration, also: &[u32]) -> (Output, Dur
             return (child.wait_with_output().unwrap(), start.elapsed());
         }
         if start.elapsed() > limit {
-            let _ = child.kill();
+            // SAFETY: kill(2) on the process group `lockstep` created for the run.
+            unsafe { libc::kill(-(child.id() as i32), libc::SIGKILL) };
             for pid in also {
                 // SAFETY: kill(2) on a stage process of the run this test started.
                 unsafe { libc::kill(*pid as i32, libc::SIGKILL) };
