@@ -1,4 +1,4 @@
-//! `lodestar locate`: the real-data contract of DESIGN.md.
+//! `lodestar locate`: the real-data contract of docs/design.md.
 //!
 //! `lodestar locate --map M --camera camera.yaml IMAGE [--prior x,y,z,sigma_m]
 //! [--altitude-agl H]` prints one JSON object `{"R", "b", "lat", "lon", "alt",

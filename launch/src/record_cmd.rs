@@ -33,8 +33,9 @@ pub struct RecordArgs {
     /// Seed of wind, camera jitter, initial error and RANSAC.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// CPUs to pin the stage processes to, e.g. 0,1.
-    #[arg(long, value_delimiter = ',', default_value = "0,1")]
+    /// CPUs to pin the stage processes to, e.g. 0,1; default: every CPU this
+    /// process may use.
+    #[arg(long, value_delimiter = ',')]
     pub cores: Vec<usize>,
     /// Name of the run (prefixes its services).
     #[arg(long, default_value = "record")]
@@ -57,13 +58,18 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         scenario: args.scenario.clone(),
         mode: Mode::Lockstep,
         duration: args.duration,
-        cores: args.cores.clone(),
+        cores: if args.cores.is_empty() {
+            crate::pipeline::supervisor::available_cores()
+        } else {
+            args.cores.clone()
+        },
         seed: args.seed,
         out: out.join("run"),
         run: args.run.clone(),
         swap_at: Vec::new(),
         kill_at: Vec::new(),
         paced: false,
+        stall_timeout: 10.0,
         build_missing: true,
     };
     let mut config = prepare(&run_args)?;

@@ -185,7 +185,7 @@ impl Source {
             caught_up: 0,
             sent_at_ns: 0,
             started: false,
-            frames: bus.frame_output((c.width * c.height) as usize)?,
+            frames: bus.frame_output(c.width as usize * c.height as usize)?,
             replay_frame: None,
             tick_out: bus.output(Topic::Ticks)?,
             truth_out: bus.output(Topic::Truth)?,

@@ -1,6 +1,6 @@
 //! Recorded flights: a dataset folder that `lodestar run` replays instead of
 //! simulating the flight, and that `lodestar record` writes from a
-//! simulated one (DESIGN.md, "Real-data contracts").
+//! simulated one (docs/design.md, "Real-data contracts").
 //!
 //! | file | content |
 //! |---|---|

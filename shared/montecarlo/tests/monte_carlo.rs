@@ -142,7 +142,11 @@ fn pkf_error_stays_at_what_was_measured() {
     // EKF, given the same bearings, is the yardstick: the PKF may not fall
     // more than 5% behind it (measured: 3%).
     let (pkf, ekf) = (stats("pkf"), stats("ekf"));
-    assert!(pkf.rmse_m <= 23.2, "PKF RMSE {:.2} m (measured 20.2 m)", pkf.rmse_m);
+    assert!(
+        pkf.rmse_m <= 23.2,
+        "PKF RMSE {:.2} m (measured 20.2 m)",
+        pkf.rmse_m
+    );
     assert!(
         pkf.rmse_observed_m <= 1.40,
         "PKF observed RMSE {:.3} m (measured 1.22 m)",
