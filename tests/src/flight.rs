@@ -15,9 +15,11 @@ use serde_json::Value;
 /// The five stages, in pipeline order.
 pub const STAGES: [&str; 5] = ["source", "features", "ransac", "pkf", "control"];
 
-/// The default world and its ORB map, built once (and kept in `target/` for
-/// the next test run; test binaries run one after another, tests of one
-/// binary wait here for each other).
+/// The default world and its ORB map (map format 2, which carries the
+/// world's CRS), built once and kept in `target/` for the next test run.
+/// Whoever builds them holds an advisory lock on a file beside them, so tests
+/// of one binary and test binaries run side by side wait for each other; the
+/// OS drops the lock of a test that dies.
 pub fn default_world() -> (PathBuf, PathBuf) {
     static BUILT: Mutex<()> = Mutex::new(());
     let _guard = BUILT.lock().unwrap_or_else(|e| e.into_inner());
@@ -26,7 +28,12 @@ pub fn default_world() -> (PathBuf, PathBuf) {
         .and_then(Path::parent)
         .expect("target/")
         .join("lodestar-test-world");
-    let (world, map) = (dir.join("world"), dir.join("map.ldmap"));
+    std::fs::create_dir_all(&dir).expect("target/lodestar-test-world");
+    let lock = std::fs::File::create(dir.join(".lock")).expect("the test world's lock file");
+    // SAFETY: flock(2) on a descriptor this function owns; released on close.
+    let locked = unsafe { libc::flock(std::os::fd::AsRawFd::as_raw_fd(&lock), libc::LOCK_EX) };
+    assert_eq!(locked, 0, "cannot lock the test world");
+    let (world, map) = (dir.join("world"), dir.join("map-v2.ldmap"));
     if !world.join("world.json").exists() {
         crate::lodestar_ok(&[
             "world",

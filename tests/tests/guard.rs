@@ -4,9 +4,8 @@
 //! absurd scenario is refused naming the field, and a stage that stops
 //! serving ends a lockstep run with a message naming it instead of a hang.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
-use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use lodestar_messages::{
@@ -15,69 +14,9 @@ use lodestar_messages::{
 };
 use lodestar_stage::metrics::Metrics;
 use lodestar_stage::{Bus, Topic};
-use lodestar_tests::{binary, lodestar, lodestar_ok};
+use lodestar_tests::flight::{default_scenario, run_name, scratch};
+use lodestar_tests::{binary, lodestar};
 use serde_json::Value;
-
-/// The default world and its ORB map, shared with `pipeline.rs` (kept in `target/`).
-fn default_world() -> (PathBuf, PathBuf) {
-    static BUILT: Mutex<()> = Mutex::new(());
-    let _guard = BUILT.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = binary("lodestar")
-        .parent()
-        .and_then(Path::parent)
-        .expect("target/")
-        .join("lodestar-test-world");
-    let (world, map) = (dir.join("world"), dir.join("map.ldmap"));
-    if !world.join("world.json").exists() {
-        lodestar_ok(&[
-            "world",
-            "generate",
-            "--seed",
-            "1",
-            "--out",
-            world.to_str().unwrap(),
-        ]);
-    }
-    if !map.exists() {
-        lodestar_ok(&[
-            "map",
-            "build",
-            "--world",
-            world.to_str().unwrap(),
-            "--out",
-            map.to_str().unwrap(),
-            "--detector",
-            "orb",
-        ]);
-    }
-    (world, map)
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("lodestar-guard-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn default_scenario(dir: &Path) -> PathBuf {
-    let (world, map) = default_world();
-    let path = dir.join("scenario.toml");
-    std::fs::write(
-        &path,
-        format!(
-            "name = \"default\"\nworld = \"{}\"\nmap = \"{}\"\n",
-            world.display(),
-            map.display()
-        ),
-    )
-    .unwrap();
-    path
-}
-
-fn run_name(test: &str) -> String {
-    format!("g{}-{test}", std::process::id())
-}
 
 /// `lodestar run` in lockstep, in its own process group (so that a test that
 /// gives up can kill the launcher and every stage at once).

@@ -8,14 +8,14 @@
 //! from), written as PNG, with a pinhole `camera.yaml` written by OpenCV.
 
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 
 use lodestar_calibration::CameraCalibration;
 use lodestar_geometry::{CameraPose, PinholeCamera};
 use lodestar_montecarlo::Scenario;
 use lodestar_render::FrameRenderer;
 use lodestar_synthetic::{normal3, rng_for};
-use lodestar_tests::{binary, lodestar, lodestar_ok};
+use lodestar_tests::flight::default_world;
+use lodestar_tests::{lodestar, lodestar_ok};
 use lodestar_world::geo::GeoFrame;
 use lodestar_world::{read_geotiff, World};
 use nalgebra::{Matrix3, Rotation3, Vector3};
@@ -29,46 +29,6 @@ const CAMERA: PinholeCamera = PinholeCamera {
     cy: 240.0,
 };
 const SIZE: (usize, usize) = (640, 480);
-
-/// The default world and its ORB map (format 2), built once and kept in
-/// `target/` for the next run.
-fn default_world() -> (PathBuf, PathBuf) {
-    static BUILT: Mutex<()> = Mutex::new(());
-    let _guard = BUILT.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = target_dir().join("lodestar-locate-world");
-    let (world, map) = (dir.join("world"), dir.join("map-v2.ldmap"));
-    if !world.join("world.json").exists() {
-        lodestar_ok(&[
-            "world",
-            "generate",
-            "--seed",
-            "1",
-            "--out",
-            world.to_str().unwrap(),
-        ]);
-    }
-    if !map.exists() {
-        lodestar_ok(&[
-            "map",
-            "build",
-            "--world",
-            world.to_str().unwrap(),
-            "--out",
-            map.to_str().unwrap(),
-            "--detector",
-            "orb",
-        ]);
-    }
-    (world, map)
-}
-
-fn target_dir() -> PathBuf {
-    binary("lodestar")
-        .parent()
-        .and_then(Path::parent)
-        .expect("target/")
-        .to_path_buf()
-}
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("lodestar-locate-{name}-{}", std::process::id()));

@@ -10,64 +10,12 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
 use lodestar_calibration::CameraCalibration;
-use lodestar_tests::{binary, lodestar_ok};
+use lodestar_tests::binary;
+use lodestar_tests::flight::default_world;
 use opencv::core::{Mat, Vector, CV_8UC1};
 use opencv::imgcodecs;
 use opencv::prelude::*;
 use serde_json::Value;
-
-/// The shared test world and map (built once, kept in `target/`, as the pipeline tests do).
-fn default_world() -> (PathBuf, PathBuf) {
-    let dir = binary("lodestar")
-        .parent()
-        .and_then(Path::parent)
-        .expect("target/")
-        .join("lodestar-test-world");
-    let (world, map) = (dir.join("world"), dir.join("map.ldmap"));
-    let lock = dir.with_extension("lock");
-    std::fs::create_dir_all(&dir).unwrap();
-    // Another test binary may be building it: wait for its lock file to go.
-    let _guard = loop {
-        match std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(&lock)
-        {
-            Ok(_) => break LockFile(lock.clone()),
-            Err(_) => std::thread::sleep(std::time::Duration::from_millis(200)),
-        }
-    };
-    if !world.join("world.json").exists() {
-        lodestar_ok(&[
-            "world",
-            "generate",
-            "--seed",
-            "1",
-            "--out",
-            world.to_str().unwrap(),
-        ]);
-    }
-    if !map.exists() {
-        lodestar_ok(&[
-            "map",
-            "build",
-            "--world",
-            world.to_str().unwrap(),
-            "--out",
-            map.to_str().unwrap(),
-            "--detector",
-            "orb",
-        ]);
-    }
-    (world, map)
-}
-
-struct LockFile(PathBuf);
-impl Drop for LockFile {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.0);
-    }
-}
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("lodestar-replay-{name}-{}", std::process::id()));
