@@ -71,11 +71,13 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         paced: false,
         stall_timeout: 10.0,
         build_missing: true,
+        check: false,
     };
     let mut config = prepare(&run_args)?;
     if config.replay.is_some() {
         bail!("the scenario replays a recorded flight; record flies a simulated one");
     }
+    crate::pipeline::preflight::run(&config)?.require(&config)?;
     config.record = Some(out.clone());
     let path = config.out.join("pipeline.json");
     std::fs::write(&path, serde_json::to_string_pretty(&config)?)

@@ -69,6 +69,10 @@ pub struct RunArgs {
     /// Build the world and the map first if they are missing.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub build_missing: bool,
+    /// Print the pre-flight check (route, heights above ground, map coverage,
+    /// tick rate) and exit without flying: 0 when it passes, 1 when not.
+    #[arg(long)]
+    pub check: bool,
 }
 
 fn parse_at(text: &str) -> Result<(String, u64), String> {
@@ -147,6 +151,14 @@ pub fn run(args: &RunArgs) -> Result<()> {
         args.cores = supervisor::available_cores();
     }
     let config = prepare(&args)?;
+    let preflight = super::preflight::run(&config)?;
+    if args.check {
+        print!("{}", preflight.table(&config));
+    }
+    preflight.require(&config)?;
+    if args.check {
+        return Ok(());
+    }
     let summary = launch(&args, &config)?;
     println!("{summary}");
     Ok(())

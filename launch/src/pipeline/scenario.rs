@@ -58,6 +58,8 @@ pub struct ScenarioFile {
     pub render_threads: Option<usize>,
     /// The camera.
     pub camera: Option<CameraConfig>,
+    /// Lowest route height above the terrain the pre-flight check accepts, m.
+    pub min_height_agl: Option<f64>,
     /// Inputs to import `world` from when it is missing.
     pub world_import: Option<super::bootstrap::WorldImport>,
     /// Options to build `map` with when it is missing.
@@ -115,6 +117,7 @@ pub fn default_config() -> PipelineConfig {
         bearing_sigma_scale: 4.0,
         pkf_form: "range".into(),
         render_threads: 2,
+        min_height_agl: lodestar_stage::config::default_min_height_agl(),
         out: "out/run".into(),
         replay: None,
         record: None,
@@ -156,7 +159,8 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
         bearing_sigma_scale,
         pkf_form,
         render_threads,
-        camera
+        camera,
+        min_height_agl
     );
     c.validate()
         .with_context(|| format!("scenario {}", path.display()))?;

@@ -161,6 +161,10 @@ pub struct PipelineConfig {
     pub pkf_form: String,
     /// Render threads of the source.
     pub render_threads: usize,
+    /// Lowest height of the route above the terrain the pre-flight check
+    /// accepts, m (scenario key `min_height_agl`).
+    #[serde(default = "default_min_height_agl")]
+    pub min_height_agl: f64,
     /// Where stages write their histograms (`DIR/stages`).
     pub out: PathBuf,
     /// Replay this recorded flight instead of simulating one (scenario key `replay`).
@@ -169,6 +173,12 @@ pub struct PipelineConfig {
     /// `lodestar record`: the source also writes the flight into this dataset folder.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub record: Option<PathBuf>,
+}
+
+/// The default `min_height_agl`, m: a fixed-wing UAV's usual floor over
+/// terrain, and a footprint of about 100 m across for the default camera.
+pub fn default_min_height_agl() -> f64 {
+    100.0
 }
 
 /// A recorded flight to replay, as the launcher found it.
@@ -297,6 +307,7 @@ impl PipelineConfig {
         for (i, s) in self.landmark_sigma.iter().enumerate() {
             positive(&format!("landmark_sigma[{i}]"), *s, 1e4, "m")?;
         }
+        within("min_height_agl", self.min_height_agl, 0.0, 1e5, "m")?;
         if !(1..=MAX_RENDER_THREADS).contains(&self.render_threads) {
             bail!(
                 "render_threads = {}: must be within 1..={MAX_RENDER_THREADS}",
