@@ -389,6 +389,9 @@ pub fn check(config: &PipelineConfig, world: &World, map: &MapDatabase) -> Resul
             waypoint: nearest(t),
             position: [pos.x, pos.y, pos.z],
         };
+        let frame = k % u64::from(config.frame_every) == 0;
+        // A frame off the world sees no map: counted, never covered.
+        p.frames += u64::from(frame);
         let ground = match world.height(pos.x, pos.y) {
             Some(g) if in_world(pos.x, pos.y) => g,
             _ => {
@@ -406,10 +409,9 @@ pub fn check(config: &PipelineConfig, world: &World, map: &MapDatabase) -> Resul
         if agl < config.min_height_agl {
             note(&mut low, at, agl, |a, b| a < b);
         }
-        if k % u64::from(config.frame_every) != 0 {
+        if !frame {
             continue;
         }
-        p.frames += 1;
         let over_area = areas.iter().position(|a| a.contains(pos.x, pos.y));
         if over_area.is_some() {
             p.frames_in_areas += 1;
@@ -433,7 +435,7 @@ pub fn check(config: &PipelineConfig, world: &World, map: &MapDatabase) -> Resul
     p.flight_time_s = config.ticks as f64 * config.dt;
     if let Some(f) = low {
         p.errors.push(format!(
-            "the route goes below min_height_agl = {} m above the terrain at {} ({:.0} m above the ground); lowest {:.0} m at {}; {} ticks below",
+            "the route goes below min_height_agl = {} m above the terrain at {}, where it is {:.0} m above the ground; lowest {:.0} m at {}; {} ticks below",
             config.min_height_agl,
             f.first,
             f.first_value,
