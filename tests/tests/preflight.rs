@@ -374,3 +374,47 @@ fn a_tick_the_renderer_cannot_feed_is_refused() {
         .unwrap();
     passes(out, "100 Hz in lockstep");
 }
+
+#[test]
+fn a_replayed_flight_skips_the_route_checks_and_says_so() {
+    let dir = scratch("preflight-replay");
+    let (world, map) = default_world();
+    // The smallest dataset the loader takes: one second of motion and two
+    // frames that are not there (replay counts them as missing).
+    let data = dir.join("dataset");
+    std::fs::create_dir_all(&data).unwrap();
+    std::fs::write(
+        data.join("dataset.json"),
+        format!(
+            "{{\"version\": 1, \"world\": \"{}\", \"map\": \"{}\", \"camera\": \"camera.yaml\", \
+             \"initial\": {{\"position\": [0, 0, 100], \"velocity\": [50, 0, 0], \
+             \"sigma\": [20, 20, 20, 2, 2, 2]}}}}",
+            world.display(),
+            map.display()
+        ),
+    )
+    .unwrap();
+    std::fs::write(
+        data.join("camera.yaml"),
+        "%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n\
+         camera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ 554., 0., 320., 0., 554., 240., 0., 0., 1. ]\n\
+         distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n   data: [ 0., 0., 0., 0., 0. ]\n",
+    )
+    .unwrap();
+    std::fs::write(data.join("frames.csv"), "t,file\n0,f0.png\n0.1,f1.png\n").unwrap();
+    let motion: String = (0..=10)
+        .map(|i| format!("{:.1},0,0,0\n", i as f64 * 0.1))
+        .collect();
+    std::fs::write(data.join("motion.csv"), format!("t,ax,ay,az\n{motion}")).unwrap();
+    // The route under the terrain that a flown scenario is refused for.
+    let path = scenario(
+        &dir,
+        "replayed",
+        &format!(
+            "waypoints = [[0, 0, 100], [2500, 600, 100], [5000, -400, 100]]\nreplay = \"{}\"",
+            data.display()
+        ),
+    );
+    let stdout = passes(check(&path, &dir), "replay of a route under the terrain");
+    assert!(stdout.contains("skipped: replay"), "{stdout}");
+}

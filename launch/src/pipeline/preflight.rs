@@ -3,8 +3,10 @@
 //!
 //! The reference trajectory is sampled at every tick, as the source flies it,
 //! and the nadir camera (`CameraPose::looking_down` along the heading, the
-//! attitude of `camera_pose_from_flight` without its jitter) is projected
-//! onto the terrain under it at every frame. A scenario is refused when:
+//! attitude of `camera_pose_from_flight` without its jitter) is projected at
+//! every frame onto the horizontal plane at the terrain height under it (the
+//! footprint over relief differs by the relief within it; the checks only
+//! ask whether the map has landmarks there). A scenario is refused when:
 //!
 //! - the route comes lower than `min_height_agl` above the terrain;
 //! - the route, or a frame's footprint, leaves the world's local extent (the
@@ -470,4 +472,43 @@ pub fn check(config: &PipelineConfig, world: &World, map: &MapDatabase) -> Resul
         ));
     }
     Ok(p)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_nadir_footprint_spans_the_image_at_its_height() {
+        let config = crate::pipeline::scenario::default_config();
+        // 1000 m above flat ground at 200 m, flying north: image x (640 px)
+        // points north, image y (480 px) east.
+        let q = footprint(
+            &config,
+            &Vector3::new(0.0, 0.0, 1200.0),
+            &Vector3::new(0.0, 50.0, 0.0),
+            200.0,
+        )
+        .unwrap();
+        let (along, across) = (320.0 / 554.0 * 1000.0, 240.0 / 554.0 * 1000.0);
+        let ys: Vec<f64> = q.iter().map(|p| p.1).collect();
+        let xs: Vec<f64> = q.iter().map(|p| p.0).collect();
+        // Exact up to f64 rounding of kilometre coordinates.
+        for (v, want) in [
+            (ys.iter().cloned().fold(f64::MIN, f64::max), along),
+            (xs.iter().cloned().fold(f64::MIN, f64::max), across),
+        ] {
+            assert!((v - want).abs() < 1e-6, "{v} against {want}");
+        }
+        assert!(inside(&q, 0.0, 0.0) && inside(&q, 400.0, 500.0));
+        assert!(!inside(&q, 0.0, along + 1.0) && !inside(&q, across + 1.0, 0.0));
+        // Under the ground there is no footprint.
+        assert!(footprint(
+            &config,
+            &Vector3::new(0.0, 0.0, 100.0),
+            &Vector3::zeros(),
+            200.0
+        )
+        .is_none());
+    }
 }
