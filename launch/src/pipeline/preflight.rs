@@ -45,6 +45,9 @@ pub const RENDER_P99_MS: f64 = 14.3;
 /// Pixels of the frame [`RENDER_P99_MS`] was measured on.
 const RENDER_PIXELS: f64 = 640.0 * 480.0;
 
+/// Why a replayed flight is not checked.
+const REPLAY_SKIPPED: &str = "replay: the flight is recorded (its frames are not rendered), so the route, map and tick-rate checks do not apply";
+
 /// Where on the route something was seen.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RoutePoint {
@@ -308,17 +311,15 @@ pub fn run(config: &PipelineConfig) -> Result<Preflight> {
     check(config, &world, &map)
 }
 
+/// The check of a replayed flight: nothing judged, and the reason.
 fn check_replay(config: &PipelineConfig) -> Result<Preflight> {
-    let mut p = Preflight {
+    Ok(Preflight {
+        skipped: Some(REPLAY_SKIPPED.into()),
         ticks: config.ticks,
         flight_time_s: config.ticks as f64 * config.dt,
         ..Preflight::default()
-    };
-    p.skipped = Some(REPLAY_SKIPPED.into());
-    Ok(p)
+    })
 }
-
-const REPLAY_SKIPPED: &str = "replay: the flight is recorded (its frames are not rendered), so the route, map and tick-rate checks do not apply";
 
 /// Runs every check of `config` over `world` and `map`.
 pub fn check(config: &PipelineConfig, world: &World, map: &MapDatabase) -> Result<Preflight> {
