@@ -109,7 +109,10 @@ fn rendered_frames_give_fixes_at_the_nominal_altitude() {
         "{}: {ok}/{frames} fixes within 15 m and 1 degree, worst error {worst:.1} m",
         kind.name()
     );
-    assert!(ok as f64 >= 0.9 * frames as f64, "{ok}/{frames}");
+    // Measured 30 of 30 (worst 10.0 m) with this honest prior; one frame of
+    // margin. A prior that claims 0.2 degrees for its 2-degree attitude error
+    // gives 27 of 30 (worst 80.9 m), which this must catch.
+    assert!(ok + 1 >= frames, "{ok}/{frames}");
 }
 
 #[test]
