@@ -168,3 +168,46 @@ pub fn wait_for_tick(run: &str, tick: u64, child: &mut std::process::Child) {
         std::thread::sleep(Duration::from_millis(50));
     }
 }
+
+/// The shipped `scenarios/sentinel2.toml`, written into `dir` with its world
+/// and map in `target/` (keyed by the scenario's text, so an edited scenario
+/// never flies a stale map; built by the first run that needs them) and its
+/// import paths made absolute. Returns the scenario file and the folder of
+/// the built world and map.
+pub fn sentinel2_scenario(dir: &Path) -> (PathBuf, PathBuf) {
+    use std::hash::{Hash, Hasher};
+    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let text = std::fs::read_to_string(repo.join("scenarios/sentinel2.toml"))
+        .expect("scenarios/sentinel2.toml");
+    let mut hasher = std::collections::hash_map::DefaultHasher::new();
+    text.hash(&mut hasher);
+    let built = crate::binary("lodestar")
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/")
+        .join(format!("lodestar-test-sentinel2-{:016x}", hasher.finish()));
+    let data = repo.join("data/");
+    let replaced = text
+        .replace(
+            "\"out/sentinel2/world\"",
+            &format!("\"{}\"", built.join("world").display()),
+        )
+        .replace(
+            "\"out/sentinel2/map.ldmap\"",
+            &format!("\"{}\"", built.join("map.ldmap").display()),
+        )
+        .replace("\"../data/", &format!("\"{}", data.display()));
+    assert_eq!(
+        replaced.matches(&*built.to_string_lossy()).count(),
+        2,
+        "the scenario's world and map keys moved"
+    );
+    assert_eq!(
+        replaced.matches(&*data.to_string_lossy()).count(),
+        2,
+        "the scenario's world_import paths moved"
+    );
+    let path = dir.join("sentinel2.toml");
+    std::fs::write(&path, replaced).expect("the Sentinel-2 scenario copy");
+    (path, built)
+}

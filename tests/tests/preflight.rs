@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use lodestar_tests::binary;
-use lodestar_tests::flight::{default_world, scratch};
+use lodestar_tests::flight::{default_world, scratch, sentinel2_scenario};
 
 /// `lodestar run --check` of `scenario`, writing into `dir/out`.
 fn check(scenario: &Path, dir: &Path) -> Output {
@@ -170,35 +170,8 @@ fn the_default_scenario_passes_and_the_check_prints_its_figures() {
 
 #[test]
 fn the_sentinel2_scenario_passes_the_check() {
-    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
-    let text = std::fs::read_to_string(repo.join("scenarios/sentinel2.toml")).unwrap();
-    // The world and the map in target/, keyed by the scenario's text, where
-    // tests/tests/sentinel2_pipeline.rs keeps them too (built when missing).
-    let key = {
-        use std::hash::{Hash, Hasher};
-        let mut h = std::collections::hash_map::DefaultHasher::new();
-        text.hash(&mut h);
-        h.finish()
-    };
-    let built = binary("lodestar")
-        .parent()
-        .and_then(Path::parent)
-        .expect("target/")
-        .join(format!("lodestar-test-sentinel2-{key:016x}"));
     let dir = scratch("preflight-s2");
-    let replaced = text
-        .replace(
-            "\"out/sentinel2/world\"",
-            &format!("\"{}\"", built.join("world").display()),
-        )
-        .replace(
-            "\"out/sentinel2/map.ldmap\"",
-            &format!("\"{}\"", built.join("map.ldmap").display()),
-        )
-        .replace("\"../data/", &format!("\"{}/data/", repo.display()));
-    assert_eq!(replaced.matches("lodestar-test-sentinel2-").count(), 2);
-    let path = dir.join("sentinel2.toml");
-    std::fs::write(&path, replaced).unwrap();
+    let (path, _) = sentinel2_scenario(&dir);
     let stdout = passes(check(&path, &dir), "sentinel2 scenario");
     println!("{stdout}");
     // Flat ground at 50 m under waypoints 5100-5500 m up: the lowest point

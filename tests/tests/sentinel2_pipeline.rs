@@ -10,15 +10,11 @@
 //! a fix within 100 m; observed position RMSE 14.2 m; ANEES 0.80. Under a
 //! minute on a quiet machine including the import and the map build.
 
-use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use lodestar_tests::binary;
+use lodestar_tests::flight::sentinel2_scenario;
 use serde_json::Value;
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
 
 /// Share of cloud pixels (255: clouds are stretched beyond the ground's
 /// 99th percentile) in a disc of radius `r` m around local (x, y).
@@ -51,48 +47,10 @@ fn cloud_share(
 
 #[test]
 fn the_sentinel2_scenario_flies_closed_loop_on_real_imagery() {
-    let text = std::fs::read_to_string(repo().join("scenarios/sentinel2.toml")).unwrap();
-    // The world and map in target/, keyed by the scenario's text, so that an
-    // edited scenario never flies a stale map.
-    let key = {
-        use std::hash::{Hash, Hasher};
-        let mut h = std::collections::hash_map::DefaultHasher::new();
-        text.hash(&mut h);
-        h.finish()
-    };
-    let built = binary("lodestar")
-        .parent()
-        .and_then(Path::parent)
-        .expect("target/")
-        .join(format!("lodestar-test-sentinel2-{key:016x}"));
     let scratch = std::env::temp_dir().join(format!("lodestar-s2-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&scratch);
     std::fs::create_dir_all(&scratch).unwrap();
-    // The shipped scenario, with its world and map in target/ and its
-    // import paths made absolute (the copy lives elsewhere).
-    let data = repo().join("data/");
-    let replaced = text
-        .replace(
-            "\"out/sentinel2/world\"",
-            &format!("\"{}\"", built.join("world").display()),
-        )
-        .replace(
-            "\"out/sentinel2/map.ldmap\"",
-            &format!("\"{}\"", built.join("map.ldmap").display()),
-        )
-        .replace("\"../data/", &format!("\"{}", data.display()));
-    assert_eq!(
-        replaced.matches(&*built.to_string_lossy()).count(),
-        2,
-        "world and map keys moved"
-    );
-    assert_eq!(
-        replaced.matches(&*data.to_string_lossy()).count(),
-        2,
-        "world_import paths moved"
-    );
-    let scenario = scratch.join("sentinel2.toml");
-    std::fs::write(&scenario, replaced).unwrap();
+    let (scenario, built) = sentinel2_scenario(&scratch);
     let out = scratch.join("run");
     let run = Command::new(binary("lodestar"))
         .args(["run", "--mode", "lockstep", "--duration", "70", "--seed"])
