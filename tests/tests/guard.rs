@@ -5,7 +5,7 @@
 //! serving ends a lockstep run with a message naming it instead of a hang.
 
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use lodestar_messages::{
@@ -14,25 +14,16 @@ use lodestar_messages::{
 };
 use lodestar_stage::metrics::Metrics;
 use lodestar_stage::{Bus, Topic};
-use lodestar_tests::flight::{default_scenario, run_name, scratch};
-use lodestar_tests::{binary, lodestar};
+use lodestar_tests::flight::{default_scenario, run_command, run_name, scratch};
+use lodestar_tests::lodestar;
 use serde_json::Value;
 
 /// `lodestar run` in lockstep, in its own process group (so that a test that
 /// gives up can kill the launcher and every stage at once).
 fn lockstep(scenario: &Path, out: &Path, run: &str, seconds: f64, extra: &[&str]) -> Child {
     use std::os::unix::process::CommandExt;
-    Command::new(binary("lodestar"))
+    run_command(scenario, out, run, seconds, extra)
         .process_group(0)
-        .args(["run", "--mode", "lockstep", "--seed", "1", "--duration"])
-        .arg(seconds.to_string())
-        .arg("--scenario")
-        .arg(scenario)
-        .arg("--out")
-        .arg(out)
-        .arg("--run")
-        .arg(run)
-        .args(extra)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
