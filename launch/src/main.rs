@@ -14,9 +14,22 @@ mod world_cmd;
 
 use clap::{Parser, Subcommand};
 
-/// GPS-denied navigation of a UAV from a camera and a map.
+/// GPS-denied navigation of a UAV from one downward camera and a map.
+///
+/// lodestar flies a UAV without GPS (Karpenko et al. 2015): feature points of
+/// the camera frame, matched against a geo-referenced map, give landmarks; a
+/// P3P-RANSAC gated by the filter's prediction turns them into a pose fix; a
+/// pseudo-measurement Kalman filter estimates position and velocity from the
+/// fixes' bearings; a locally optimal controller keeps to the route.
+///
+/// `run` flies the whole loop as five processes over iceoryx2 shared memory
+/// (simulated, or a recorded flight replayed) and writes report.json, the
+/// trace and plots; `stats` and `swap` act on a running one; `record` writes
+/// a simulated flight as a dataset. `world` and `map` make what a flight
+/// needs; `pose`, `locate`, `demo` and `montecarlo` run the parts offline;
+/// `bench` measures the pipeline.
 #[derive(Parser)]
-#[command(name = "lodestar", version, about)]
+#[command(name = "lodestar", version)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -33,12 +46,14 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Bearing-only Monte Carlo flights: PKF against EKF and UKF, bias and ANEES.
     Montecarlo(montecarlo_cmd::MonteCarloArgs),
-    /// The world: generate the default one, or preview one.
+    /// The world: generate the default one, import one from your GeoTIFFs
+    /// (two orthophotos and a height model or a flat height), or preview one.
     World(world_cmd::WorldArgs),
     /// The map database: build it from a world's template orthophoto.
     Map(map_cmd::MapArgs),
-    /// The whole pipeline: five stage processes over iceoryx2, watched,
-    /// evaluated, with report.json and plots.
+    /// The whole pipeline: five stage processes over iceoryx2, swapped and
+    /// restarted as asked or when one dies, evaluated, with report.json,
+    /// trace.csv and plots (`--check`: the pre-flight check alone).
     Run(pipeline::run_cmd::RunArgs),
     /// The live per-stage table of a running pipeline.
     Stats(pipeline::stats_cmd::StatsArgs),
@@ -46,7 +61,8 @@ enum Command {
     Record(record_cmd::RecordArgs),
     /// Replace one stage of a running pipeline with a new process (make before break).
     Swap(pipeline::swap_cmd::SwapArgs),
-    /// The pipeline's benchmarks: transport, per-stage latency, the deadline study.
+    /// The pipeline's benchmarks: transport, per-stage latency, the deadline
+    /// study, render time.
     Bench(bench_cmd::BenchArgs),
 }
 

@@ -16,7 +16,8 @@ use lodestar_dataset::{DatasetWriter, Initial, Manifest};
 use lodestar_geometry::PinholeCamera;
 use lodestar_stage::Mode;
 
-use crate::pipeline::run_cmd::{launch, prepare, RunArgs};
+use crate::pipeline::launcher::launch;
+use crate::pipeline::run_cmd::{prepare, RunArgs};
 
 /// `lodestar record`
 #[derive(Args, Clone, Debug)]
@@ -59,7 +60,7 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         mode: Mode::Lockstep,
         duration: args.duration,
         cores: if args.cores.is_empty() {
-            crate::pipeline::supervisor::available_cores()
+            crate::pipeline::process::available_cores()
         } else {
             args.cores.clone()
         },
@@ -82,7 +83,7 @@ pub fn run(args: &RecordArgs) -> Result<()> {
     let path = config.out.join("pipeline.json");
     std::fs::write(&path, serde_json::to_string_pretty(&config)?)
         .with_context(|| format!("cannot write {}", path.display()))?;
-    let summary = launch(&run_args, &config)?;
+    let summary = launch(&run_args.launch_options(), &config)?;
 
     let start = config.launch_state()?;
     let manifest = Manifest {

@@ -1,5 +1,6 @@
 //! The run's report: the stages' histogram files merged into `report.json`
-//! (docs/design.md's contract, extended), the per-stage table, and the PNG plots.
+//! (docs/design.md's contract, extended) and the per-stage table. The plots
+//! are in [`super::plots`].
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -7,15 +8,12 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use hdrhistogram::Histogram;
 use lodestar_messages::FixStatus;
-use lodestar_plots::{write_png, Panel, Series, Style};
 use lodestar_stage::metrics::{decode, StageRecord};
 use lodestar_stage::PipelineConfig;
-use nalgebra::Vector3;
 use serde_json::{json, Value};
 
 use super::evaluator::{finite, Trace};
-use super::run_cmd::StageEvent;
-use super::supervisor::STAGES;
+use super::supervisor::{Change, StageEvent, STAGES};
 
 /// One stage's records merged over all its instances.
 pub struct MergedStage {
@@ -159,7 +157,7 @@ pub fn build(
             *by_status.entry(name).or_insert(0u64) += 1;
         }
     }
-    let event_json = |kind: &str| -> Vec<Value> {
+    let event_json = |kind: Change| -> Vec<Value> {
         events
             .iter()
             .filter(|e| e.kind == kind)
@@ -212,8 +210,8 @@ pub fn build(
         "stages": stages,
         "end_to_end": end_to_end,
         "accuracy": trace.accuracy(&config.areas),
-        "swaps": event_json("swap"),
-        "restarts": event_json("restart"),
+        "swaps": event_json(Change::Swap),
+        "restarts": event_json(Change::Restart),
         "lost_frames": lost,
         "latency_bounded": trace.latency_bounded(),
         "timeliness": timeliness,
@@ -275,210 +273,4 @@ pub fn table(report: &Value) -> String {
         report["restarts"].as_array().map_or(0, Vec::len),
     );
     out
-}
-
-const BLUE: (u8, u8, u8) = (40, 90, 200);
-const BLACK: (u8, u8, u8) = (20, 20, 20);
-const RED: (u8, u8, u8) = (210, 40, 40);
-const GREEN: (u8, u8, u8) = (40, 150, 60);
-const STAGE_COLORS: [(u8, u8, u8); 6] = [
-    (40, 90, 200),
-    (230, 140, 20),
-    (40, 150, 60),
-    (210, 40, 40),
-    (120, 60, 170),
-    (20, 20, 20),
-];
-
-fn line(label: &str, points: Vec<(f64, f64)>, color: (u8, u8, u8)) -> Series {
-    Series {
-        label: label.into(),
-        points,
-        color,
-        style: Style::Line,
-    }
-}
-
-/// Writes `tracking.png`, `error.png`, `sigma.png` and `latency.png` into `dir`.
-pub fn plots(config: &PipelineConfig, trace: &Trace, dir: &Path) -> Result<()> {
-    let dt = config.dt;
-    let rows: Vec<(f64, &super::evaluator::TickRecord)> = trace
-        .ticks
-        .iter()
-        .map(|(k, r)| (*k as f64 * dt, r))
-        .collect();
-    let inside = |t: &[f64; 6]| {
-        config
-            .areas
-            .iter()
-            .any(|a| t[0] >= a[0] && t[0] <= a[2] && t[1] >= a[1] && t[1] <= a[3])
-    };
-    let mut bands = Vec::new();
-    let mut open: Option<f64> = None;
-    for (t, r) in &rows {
-        let seen = r.truth.as_ref().is_some_and(inside);
-        match (seen, open) {
-            (true, None) => open = Some(*t),
-            (false, Some(s)) => {
-                bands.push((s, *t));
-                open = None;
-            }
-            _ => {}
-        }
-    }
-    if let (Some(s), Some((t, _))) = (open, rows.last()) {
-        bands.push((s, *t));
-    }
-    let axes = ["x", "y", "z"];
-    let tracking: Vec<Panel> = (0..3)
-        .map(|a| Panel {
-            title: format!("{} tracking (fixes in red)", axes[a]),
-            x_label: "t, s".into(),
-            y_label: format!("{}, m", axes[a]),
-            series: vec![
-                line(
-                    "reference",
-                    rows.iter()
-                        .filter_map(|(t, r)| r.reference.map(|p| (*t, p[a])))
-                        .collect(),
-                    BLUE,
-                ),
-                line(
-                    "true",
-                    rows.iter()
-                        .filter_map(|(t, r)| r.truth.map(|p| (*t, p[a])))
-                        .collect(),
-                    BLACK,
-                ),
-                line(
-                    "estimate",
-                    rows.iter()
-                        .filter_map(|(t, r)| r.estimate.map(|(x, _)| (*t, x[a])))
-                        .collect(),
-                    GREEN,
-                ),
-                Series {
-                    label: "fix".into(),
-                    points: rows
-                        .iter()
-                        .filter_map(|(t, r)| {
-                            r.fix
-                                .filter(|(s, _)| *s == FixStatus::Ok as u32)
-                                .map(|(_, c)| (*t, c[a]))
-                        })
-                        .collect(),
-                    color: RED,
-                    style: Style::Squares,
-                },
-            ],
-            bands: bands.clone(),
-        })
-        .collect();
-    write_png(&dir.join("tracking.png"), &tracking, 1200, 300)?;
-
-    let error: Vec<Panel> = (0..3)
-        .map(|a| {
-            let mut err = Vec::new();
-            let mut hi = Vec::new();
-            let mut lo = Vec::new();
-            for (t, r) in &rows {
-                if let (Some(truth), Some((x, p))) = (r.truth, r.estimate) {
-                    err.push((*t, x[a] - truth[a]));
-                    let s = 3.0 * p[a][a].max(0.0).sqrt();
-                    hi.push((*t, s));
-                    lo.push((*t, -s));
-                }
-            }
-            Panel {
-                title: format!("{} error of the PKF and its 3-sigma band", axes[a]),
-                x_label: "t, s".into(),
-                y_label: "m".into(),
-                series: vec![
-                    line("error", err, BLACK),
-                    line("+3 sigma", hi, RED),
-                    line("-3 sigma", lo, RED),
-                ],
-                bands: bands.clone(),
-            }
-        })
-        .collect();
-    write_png(&dir.join("error.png"), &error, 1200, 300)?;
-
-    let sigma = Panel {
-        title: "sqrt(Pxx + Pyy + Pzz) and the position error".into(),
-        x_label: "t, s".into(),
-        y_label: "m".into(),
-        series: vec![
-            line(
-                "sqrt(trace P)",
-                rows.iter()
-                    .filter_map(|(t, r)| {
-                        r.estimate
-                            .map(|(_, p)| (*t, (p[0][0] + p[1][1] + p[2][2]).max(0.0).sqrt()))
-                    })
-                    .collect(),
-                BLUE,
-            ),
-            line(
-                "|error|",
-                rows.iter()
-                    .filter_map(|(t, r)| match (r.truth, r.estimate) {
-                        (Some(tr), Some((x, _))) => Some((
-                            *t,
-                            (Vector3::new(x[0], x[1], x[2]) - Vector3::new(tr[0], tr[1], tr[2]))
-                                .norm(),
-                        )),
-                        _ => None,
-                    })
-                    .collect(),
-                BLACK,
-            ),
-        ],
-        bands: bands.clone(),
-    };
-    write_png(&dir.join("sigma.png"), &[sigma], 1200, 360)?;
-
-    // Latency distributions: the quantile function of each stage's service
-    // time, and of the end-to-end latency.
-    let merged = merge(&config.stages_dir())?;
-    let quantiles: Vec<f64> = (0..=200)
-        .map(|i| 1.0 - 10f64.powf(-3.0 * i as f64 / 200.0))
-        .collect();
-    let curve = |h: &Histogram<u64>| -> Vec<(f64, f64)> {
-        quantiles
-            .iter()
-            .map(|q| {
-                (
-                    -(1.0 - q).max(1e-3).log10(),
-                    h.value_at_quantile(*q) as f64 / 1e6,
-                )
-            })
-            .collect()
-    };
-    let mut series = Vec::new();
-    for (i, name) in STAGES.iter().enumerate() {
-        if let Some(m) = merged.get(*name) {
-            if !m.service.is_empty() {
-                series.push(line(
-                    &format!("{name} service"),
-                    curve(&m.service),
-                    STAGE_COLORS[i],
-                ));
-            }
-        }
-    }
-    if let Some(m) = merged.get("control") {
-        if !m.since_capture.is_empty() {
-            series.push(line("end to end", curve(&m.since_capture), STAGE_COLORS[5]));
-        }
-    }
-    let latency = Panel {
-        title: "latency quantiles (x: 0 = p0, 1 = p90, 2 = p99, 3 = p99.9)".into(),
-        x_label: "-log10(1 - q)".into(),
-        y_label: "ms".into(),
-        series,
-        bands: Vec::new(),
-    };
-    write_png(&dir.join("latency.png"), &[latency], 1200, 420)?;
-    Ok(())
 }

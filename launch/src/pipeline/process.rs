@@ -1,0 +1,137 @@
+//! One stage process: started pinned to the run's cores with its output in
+//! `DIR/logs/`, watched for its exit, signalled. The [`Supervisor`] decides
+//! when to start and stop them.
+//!
+//! [`Supervisor`]: super::supervisor::Supervisor
+
+use std::fs::File;
+use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+
+use anyhow::{Context, Result};
+
+/// One running stage process.
+pub struct StageProcess {
+    /// Instance number.
+    pub instance: u32,
+    /// The binary it runs.
+    pub binary: PathBuf,
+    /// The OS process.
+    pub child: Child,
+    /// Its log file.
+    pub log: PathBuf,
+}
+
+impl StageProcess {
+    /// The exit status, if it has exited.
+    pub fn exited(&mut self) -> Option<ExitStatus> {
+        self.child.try_wait().ok().flatten()
+    }
+
+    /// Sends `signal` to it.
+    pub fn signal(&self, signal: i32) {
+        // SAFETY: kill(2) on a pid we own; at worst it fails with ESRCH.
+        unsafe { libc::kill(self.child.id() as i32, signal) };
+    }
+
+    /// The last lines of its log, for error messages.
+    pub fn log_tail(&self) -> String {
+        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        lines[lines.len().saturating_sub(8)..].join("\n")
+    }
+}
+
+/// How a process ended, in words.
+pub fn describe(status: &ExitStatus) -> String {
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exit code {c}"),
+        (None, Some(s)) => format!("signal {s}"),
+        _ => "unknown".into(),
+    }
+}
+
+/// The binary of process `stage` shipped beside the `lodestar` executable:
+/// `lodestar-STAGE`.
+pub fn default_binary(stage: &str) -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("cannot find the lodestar executable")?;
+    let dir = exe
+        .parent()
+        .context("the lodestar executable has no folder")?;
+    let path = dir.join(format!("lodestar-{stage}"));
+    anyhow::ensure!(
+        path.exists(),
+        "stage binary {} is missing (build the workspace: cargo build --release)",
+        path.display()
+    );
+    Ok(path)
+}
+
+/// Starts `binary` as instance `instance` of `stage`, pinned to `cores`, its
+/// output going to `DIR/logs/STAGE-INSTANCE.log`.
+pub fn spawn(
+    stage: &str,
+    instance: u32,
+    binary: &Path,
+    config: &Path,
+    out: &Path,
+    cores: &[usize],
+    standby: bool,
+) -> Result<StageProcess> {
+    let logs = out.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("cannot create {}", logs.display()))?;
+    let log = logs.join(format!("{stage}-{instance}.log"));
+    let file = File::create(&log).with_context(|| format!("cannot create {}", log.display()))?;
+    let mut cmd = Command::new(binary);
+    cmd.arg("--config")
+        .arg(config)
+        .arg("--instance")
+        .arg(instance.to_string())
+        .stdin(Stdio::null())
+        .stdout(file.try_clone()?)
+        .stderr(file);
+    if standby {
+        cmd.arg("--standby");
+    }
+    let cores = cores.to_vec();
+    // SAFETY: between fork and exec only async-signal-safe calls: prctl, CPU_SET
+    // and sched_setaffinity on the child itself.
+    unsafe {
+        cmd.pre_exec(move || {
+            // A stage does not outlive its launcher.
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            for &c in &cores {
+                libc::CPU_SET(c, &mut set);
+            }
+            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    let child = cmd
+        .spawn()
+        .with_context(|| format!("cannot start {} for stage {stage}", binary.display()))?;
+    Ok(StageProcess {
+        instance,
+        binary: binary.to_path_buf(),
+        child,
+        log,
+    })
+}
+
+/// The CPUs this process may run on.
+pub fn available_cores() -> Vec<usize> {
+    // SAFETY: sched_getaffinity writes into the set we pass.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return vec![0];
+        }
+        (0..libc::CPU_SETSIZE as usize)
+            .filter(|&c| libc::CPU_ISSET(c, &set))
+            .collect()
+    }
+}
