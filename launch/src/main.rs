@@ -4,6 +4,7 @@
 mod bench_cmd;
 mod correspondences_csv;
 mod demo;
+mod fuzz_cmd;
 mod locate_cmd;
 mod map_cmd;
 mod montecarlo_cmd;
@@ -48,6 +49,8 @@ enum Command {
     Swap(pipeline::swap_cmd::SwapArgs),
     /// The pipeline's benchmarks: transport, per-stage latency, the deadline study.
     Bench(bench_cmd::BenchArgs),
+    /// The fuzz campaign over every parser and message: no panic, no hang.
+    Fuzz(fuzz_cmd::FuzzArgs),
 }
 
 fn main() {
@@ -66,6 +69,7 @@ fn main() {
         Command::Stats(args) => pipeline::stats_cmd::run(&args),
         Command::Swap(args) => pipeline::swap_cmd::run(&args),
         Command::Bench(args) => bench_cmd::run(&args),
+        Command::Fuzz(args) => fuzz_cmd::run(&args),
     };
     if let Err(err) = result {
         eprintln!("lodestar: error: {err:#}");
