@@ -15,7 +15,10 @@ fn seeds() -> PathBuf {
 
 /// Runs `cases` cases of `target` and checks the counts.
 fn fuzz(target: &str, cases: u64) {
-    let out = std::env::temp_dir().join(format!("lodestar-fuzz-test-{}-{target}", std::process::id()));
+    let out = std::env::temp_dir().join(format!(
+        "lodestar-fuzz-test-{}-{target}",
+        std::process::id()
+    ));
     let run = lodestar(&[
         "fuzz",
         "--target",
@@ -35,8 +38,16 @@ fn fuzz(target: &str, cases: u64) {
     let t = &report["targets"][0];
     assert_eq!(t["target"], target);
     assert_eq!(t["cases"].as_u64(), Some(cases), "{stderr}");
-    assert_eq!(t["panics"].as_u64(), Some(0), "fuzz {target} panicked:\n{stderr}");
-    assert_eq!(t["hangs"].as_u64(), Some(0), "fuzz {target} hung:\n{stderr}");
+    assert_eq!(
+        t["panics"].as_u64(),
+        Some(0),
+        "fuzz {target} panicked:\n{stderr}"
+    );
+    assert_eq!(
+        t["hangs"].as_u64(),
+        Some(0),
+        "fuzz {target} hung:\n{stderr}"
+    );
     assert_eq!(
         t["unnamed_errors"].as_u64(),
         Some(0),
@@ -47,7 +58,10 @@ fn fuzz(target: &str, cases: u64) {
     assert_eq!(valid + errors, cases);
     // The unmutated seeds (one case in sixteen) and harmless edits load: a
     // target refusing everything would test nothing past its first check.
-    assert!(valid >= cases / 32, "fuzz {target}: only {valid} valid of {cases}:\n{stderr}");
+    assert!(
+        valid >= cases / 32,
+        "fuzz {target}: only {valid} valid of {cases}:\n{stderr}"
+    );
     // And the mutations reach more than one check.
     let kinds = t["errors_by_kind"].as_object().unwrap();
     assert!(kinds.len() >= 3, "fuzz {target}: error kinds {kinds:?}");
@@ -94,5 +108,8 @@ fn an_unknown_target_is_refused_with_the_list() {
     let run = lodestar(&["fuzz", "--target", "nope", "--cases", "1"]);
     assert!(!run.status.success());
     let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(stderr.contains("'nope'") && stderr.contains("messages"), "{stderr}");
+    assert!(
+        stderr.contains("'nope'") && stderr.contains("messages"),
+        "{stderr}"
+    );
 }

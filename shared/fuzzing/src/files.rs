@@ -155,6 +155,15 @@ pub fn quiet_gdal() {
     ONCE.call_once(|| gdal::config::set_error_handler(|_, _, _| {}));
 }
 
+/// Keeps OpenCV's warnings (an unreadable frame, say) off stderr: the
+/// dataset reader returns them as errors already.
+pub fn quiet_opencv() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let _ = opencv::core::set_log_level(opencv::core::LogLevel::LOG_LEVEL_SILENT);
+    });
+}
+
 /// `camera.yaml` through OpenCV's FileStorage ([`CameraCalibration::read`]),
 /// then its camera matrix.
 pub struct CameraYaml;
@@ -164,6 +173,7 @@ impl Target for CameraYaml {
         "camera"
     }
     fn prepare(&self, seeds: &Path, scratch: &Path) -> Result<Vec<SeedFile>, String> {
+        quiet_opencv();
         let files = copy_tree(&seeds.join("camera"), scratch)?;
         seed_files(scratch, &files)
     }
@@ -192,6 +202,7 @@ impl Target for DatasetFolder {
     }
     fn prepare(&self, seeds: &Path, scratch: &Path) -> Result<Vec<SeedFile>, String> {
         quiet_gdal();
+        quiet_opencv();
         copy_tree(&seeds.join("world"), &scratch.join("world"))?;
         let map = std::fs::read_dir(seeds.join("map"))
             .map_err(|e| format!("seed folder {}: {e}", seeds.join("map").display()))?

@@ -9,7 +9,9 @@ use std::mem::{size_of, MaybeUninit};
 use std::path::Path;
 
 use lodestar_control::TrackingController;
-use lodestar_filter::{Bearing, BearingFrame, BearingNoise, ElevationForm, Estimate, Pkf, Timeline};
+use lodestar_filter::{
+    Bearing, BearingFrame, BearingNoise, ElevationForm, Estimate, Pkf, Timeline,
+};
 use lodestar_flight::{AccelerationLimits, MotionModel, ReferenceTrajectory, TrueUav};
 use lodestar_geometry::{estimate_pose, PinholeCamera, PoseOptions};
 use lodestar_messages::{
@@ -85,7 +87,10 @@ fn ground_views(n: usize) -> Vec<([f64; 2], [f64; 3])> {
             // Nadir camera: A = diag(1, -1, -1), r' = A (p - b), c = K r' / r'_z.
             let rc = [p[0] - CENTRE[0], -(p[1] - CENTRE[1]), -(p[2] - CENTRE[2])];
             let c = camera();
-            ([c.fx * rc[0] / rc[2] + c.cx, c.fy * rc[1] / rc[2] + c.cy], p)
+            (
+                [c.fx * rc[0] / rc[2] + c.cx, c.fy * rc[1] / rc[2] + c.cy],
+                p,
+            )
         })
         .collect()
 }
@@ -270,15 +275,17 @@ fn prior() -> Estimate {
 }
 
 fn assert_finite(what: &str, e: &Estimate) {
-    assert!(e.is_finite(), "{what} left a non-finite filter state: {e:?}");
+    assert!(
+        e.is_finite(),
+        "{what} left a non-finite filter state: {e:?}"
+    );
 }
 
 impl Messages {
     /// Validates `bytes` as message `ty` and runs the consumer of a valid one.
     fn consume(ty: &str, bytes: &[u8]) -> Result<(), Invalid> {
         match ty {
-            "frame" => decode::<FrameHeader>(bytes)
-                .validate_with_len((FRAME.0 * FRAME.1) as usize),
+            "frame" => decode::<FrameHeader>(bytes).validate_with_len((FRAME.0 * FRAME.1) as usize),
             "tick" => {
                 let t = decode::<Tick>(bytes);
                 t.validate()?;
@@ -298,7 +305,9 @@ impl Messages {
                 window().check_at("matches.stamp.tick", m.stamp.tick, 0)?;
                 let pixels: Vec<_> = m.entries().iter().map(|c| c.pixel.into()).collect();
                 let points: Vec<_> = m.entries().iter().map(|c| c.landmark.into()).collect();
-                if let Ok(fix) = estimate_pose(&camera(), &pixels, &points, &PoseOptions::default(), None) {
+                if let Ok(fix) =
+                    estimate_pose(&camera(), &pixels, &points, &PoseOptions::default(), None)
+                {
                     assert!(
                         fix.pose.centre.iter().all(|v| v.is_finite())
                             && fix.pose.rotation.iter().all(|v| v.is_finite()),
@@ -348,7 +357,10 @@ impl Messages {
                 window().check_at("estimate.stamp.tick", e.stamp.tick, 0)?;
                 // The control stage: eq. 23 towards the reference at the estimate's tick.
                 let reference = ReferenceTrajectory::through_waypoints(
-                    &[Vector3::new(0.0, 0.0, 1000.0), Vector3::new(4000.0, 0.0, 1000.0)],
+                    &[
+                        Vector3::new(0.0, 0.0, 1000.0),
+                        Vector3::new(4000.0, 0.0, 1000.0),
+                    ],
                     40.0,
                 )
                 .expect("two distinct waypoints");
@@ -389,7 +401,8 @@ impl Messages {
                 let mut rng = rand::rngs::StdRng::seed_from_u64(1);
                 let applied = uav.fly(&Vector3::from(c.accel), &mut rng);
                 assert!(
-                    applied.iter().all(|v| v.is_finite()) && uav.position().iter().all(|v| v.is_finite()),
+                    applied.iter().all(|v| v.is_finite())
+                        && uav.position().iter().all(|v| v.is_finite()),
                     "a validated command flew the UAV to a non-finite state"
                 );
                 Ok(())

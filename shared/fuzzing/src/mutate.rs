@@ -128,12 +128,15 @@ impl Mutator {
             _ => {}
         }
         let mut out = seed.to_vec();
-        let edits = 1 + self.rng.random_range(0..6usize).min(self.rng.random_range(0..6));
+        let edits = 1 + self
+            .rng
+            .random_range(0..6usize)
+            .min(self.rng.random_range(0..6));
         for _ in 0..edits {
             match kind {
                 InputKind::Text if self.rng.random_bool(0.6) => self.text_edit(&mut out),
                 InputKind::Binary if self.rng.random_bool(0.5) => self.word_edit(&mut out),
-                _ => self.byte_edit(&mut out, others),
+                _ => self.byte_edit(&mut out, others, kind),
             }
         }
         out
@@ -154,12 +157,27 @@ impl Mutator {
         (start, start + n)
     }
 
-    fn byte_edit(&mut self, out: &mut Vec<u8>, others: &[&[u8]]) {
+    /// A random byte: mostly ASCII in text, so that most edits keep the
+    /// file readable as UTF-8 and reach the parser (raw bytes still come
+    /// from bit flips of the high bit and the all-random cases).
+    fn byte(&mut self, kind: InputKind) -> u8 {
+        match kind {
+            InputKind::Text if self.rng.random_bool(0.95) => self.rng.random_range(0..128),
+            _ => self.rng.random(),
+        }
+    }
+
+    fn byte_edit(&mut self, out: &mut Vec<u8>, others: &[&[u8]], kind: InputKind) {
         let len = out.len();
         match self.rng.random_range(0..9) {
             0 | 1 if len > 0 => {
                 let i = self.index(len);
-                out[i] ^= 1 << self.rng.random_range(0..8);
+                let top = if kind == InputKind::Text && self.rng.random_bool(0.95) {
+                    7
+                } else {
+                    8
+                };
+                out[i] ^= 1 << self.rng.random_range(0..top);
             }
             2 if len > 0 => {
                 let i = self.index(len);
@@ -168,7 +186,7 @@ impl Mutator {
             3 => {
                 let i = self.index(len + 1);
                 let n = self.rng.random_range(1..=16);
-                let bytes: Vec<u8> = (0..n).map(|_| self.rng.random()).collect();
+                let bytes: Vec<u8> = (0..n).map(|_| self.byte(kind)).collect();
                 out.splice(i..i, bytes);
             }
             4 if len > 0 => {
@@ -196,9 +214,12 @@ impl Mutator {
             }
             _ if len > 0 => {
                 let i = self.index(len);
-                out[i] = self.rng.random();
+                out[i] = self.byte(kind);
             }
-            _ => out.push(self.rng.random()),
+            _ => {
+                let b = self.byte(kind);
+                out.push(b);
+            }
         }
     }
 
@@ -288,7 +309,11 @@ impl Mutator {
                 // Swapped with another line.
                 let (c, d) = lines[self.index(lines.len())];
                 if (c, d) != (a, b) {
-                    let (first, second) = if a < c { ((a, b), (c, d)) } else { ((c, d), (a, b)) };
+                    let (first, second) = if a < c {
+                        ((a, b), (c, d))
+                    } else {
+                        ((c, d), (a, b))
+                    };
                     let one = out[first.0..first.1].to_vec();
                     let two = out[second.0..second.1].to_vec();
                     out.splice(second.0..second.1, one);
@@ -314,8 +339,7 @@ pub fn numeric_tokens(text: &[u8]) -> Vec<(usize, usize)> {
             i += 1;
             while i < text.len() {
                 let d = text[i];
-                let exponent_sign =
-                    (d == b'-' || d == b'+') && matches!(text[i - 1], b'e' | b'E');
+                let exponent_sign = (d == b'-' || d == b'+') && matches!(text[i - 1], b'e' | b'E');
                 if d.is_ascii_digit() || d == b'.' || d == b'e' || d == b'E' || exponent_sign {
                     i += 1;
                 } else {
@@ -375,6 +399,8 @@ mod tests {
         let distinct: std::collections::HashSet<_> = a.iter().collect();
         assert!(distinct.len() > 150, "{} distinct of 200", distinct.len());
         // Some cases must carry an extreme number where a number was.
-        assert!(a.iter().any(|c| c.windows(3).any(|w| w == b"NaN" || w == b"inf")));
+        assert!(a
+            .iter()
+            .any(|c| c.windows(3).any(|w| w == b"NaN" || w == b"inf")));
     }
 }

@@ -214,7 +214,7 @@ struct Worker {
 
 impl Worker {
     fn start(target: Arc<dyn Target>, options: &Options, number: u64) -> Result<Self, String> {
-        let scratch = std::env::temp_dir().join(format!(
+        let scratch = scratch_root().join(format!(
             "lodestar-fuzz-{}-{}-{number}",
             std::process::id(),
             target.name()
@@ -267,6 +267,18 @@ impl Worker {
     }
 }
 
+/// Where the workers' scratch folders go: `/dev/shm` when there is one
+/// (a case writes and restores a file: memory, not a disk, takes that), else
+/// the temporary folder.
+fn scratch_root() -> PathBuf {
+    let shm = Path::new("/dev/shm");
+    if shm.is_dir() {
+        shm.into()
+    } else {
+        std::env::temp_dir()
+    }
+}
+
 /// FNV-1a of a name: each target's generator differs for one campaign seed.
 fn name_hash(name: &str) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -278,7 +290,14 @@ fn name_hash(name: &str) -> u64 {
 }
 
 /// Saves a failing input beside a text file saying what it did.
-fn save(dir: &Path, target: &str, case: u64, file: &SeedFile, bytes: &[u8], message: &str) -> String {
+fn save(
+    dir: &Path,
+    target: &str,
+    case: u64,
+    file: &SeedFile,
+    bytes: &[u8],
+    message: &str,
+) -> String {
     let base = file.name.replace(['/', '\\'], "_");
     let path = dir.join(format!("{target}-case{case}-{base}"));
     let saved = std::fs::create_dir_all(dir)
@@ -286,7 +305,10 @@ fn save(dir: &Path, target: &str, case: u64, file: &SeedFile, bytes: &[u8], mess
         .and_then(|_| {
             std::fs::write(
                 path.with_extension("txt"),
-                format!("target {target}, case {case}, file {}\n{message}\n", file.name),
+                format!(
+                    "target {target}, case {case}, file {}\n{message}\n",
+                    file.name
+                ),
             )
         });
     match saved {
@@ -295,11 +317,18 @@ fn save(dir: &Path, target: &str, case: u64, file: &SeedFile, bytes: &[u8], mess
     }
 }
 
-/// The error's shape as a kind: digits and quoted text blanked, the scratch folder dropped.
+/// The error's shape as a kind: its last line (a parser's message after
+/// its snippet), digits and quoted text blanked.
 pub fn kind_of_message(message: &str) -> String {
+    let line = message
+        .lines()
+        .rev()
+        .find(|l| !l.trim().is_empty())
+        .unwrap_or("")
+        .trim();
     let mut out = String::new();
     let mut quote: Option<char> = None;
-    for c in message.chars() {
+    for c in line.chars() {
         match quote {
             Some(q) if c == q => {
                 quote = None;
@@ -347,7 +376,10 @@ pub fn run_target(
     // The seeds as the first worker prepared them (every worker prepares the same).
     let files = target.prepare(&options.seeds, &worker.scratch)?;
     if files.is_empty() {
-        return Err(format!("target {name}: no seed files in {}", options.seeds.display()));
+        return Err(format!(
+            "target {name}: no seed files in {}",
+            options.seeds.display()
+        ));
     }
     let mut mutator = Mutator::new(StdRng::seed_from_u64(options.seed ^ name_hash(name)));
     let mut report = TargetReport {
@@ -378,7 +410,8 @@ pub fn run_target(
             Ok(Answer::Done(Err(rejected))) => {
                 report.errors += 1;
                 let kinds = report.errors_by_kind.len();
-                let key = if kinds < MAX_KINDS || report.errors_by_kind.contains_key(&rejected.kind) {
+                let key = if kinds < MAX_KINDS || report.errors_by_kind.contains_key(&rejected.kind)
+                {
                     rejected.kind
                 } else {
                     "other".into()
@@ -395,7 +428,14 @@ pub fn run_target(
             }
             Ok(Answer::Panicked(message)) => {
                 report.panics += 1;
-                let saved = save(&options.out.join("crashes"), name, case, file, &bytes, &message);
+                let saved = save(
+                    &options.out.join("crashes"),
+                    name,
+                    case,
+                    file,
+                    &bytes,
+                    &message,
+                );
                 report.failures.push(Failure {
                     case,
                     file: file.name.clone(),
@@ -406,7 +446,14 @@ pub fn run_target(
             Err(mpsc::RecvTimeoutError::Timeout) | Err(mpsc::RecvTimeoutError::Disconnected) => {
                 report.hangs += 1;
                 let message = format!("no answer within {} ms", options.timeout.as_millis());
-                let saved = save(&options.out.join("hangs"), name, case, file, &bytes, &message);
+                let saved = save(
+                    &options.out.join("hangs"),
+                    name,
+                    case,
+                    file,
+                    &bytes,
+                    &message,
+                );
                 report.failures.push(Failure {
                     case,
                     file: file.name.clone(),

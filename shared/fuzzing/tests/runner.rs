@@ -62,7 +62,10 @@ fn panics_and_hangs_are_caught_counted_and_saved() {
         max_hangs: 100,
     };
     let report = run_target(Arc::new(Planted), &options, &|_, _| {}).unwrap();
-    assert_eq!(report.cases, 600, "every case ran, past the panics and hangs");
+    assert_eq!(
+        report.cases, 600,
+        "every case ran, past the panics and hangs"
+    );
     assert!(report.panics >= 2, "{report:?}");
     assert!(report.hangs >= 1, "{report:?}");
     assert_eq!(
@@ -76,7 +79,11 @@ fn panics_and_hangs_are_caught_counted_and_saved() {
         .iter()
         .find(|f| f.message.contains("planted panic"))
         .expect("the panic's message is kept");
-    assert!(panic.message.contains("runner.rs"), "with its location: {}", panic.message);
+    assert!(
+        panic.message.contains("runner.rs"),
+        "with its location: {}",
+        panic.message
+    );
     let saved = std::fs::read(&panic.saved).expect("the crashing input is saved");
     assert_eq!(saved.first(), Some(&b'P'));
     let hang = report

@@ -189,7 +189,13 @@ impl World {
             template,
             camera,
         };
-        world.check_extents()?;
+        // Name the folder: the extents come from three files and world.json.
+        world.check_extents().map_err(|e| match e {
+            WorldError::ExtentMismatch { reason } => WorldError::ExtentMismatch {
+                reason: format!("{reason}, in {}", path.display()),
+            },
+            e => e,
+        })?;
         Ok(world)
     }
 
