@@ -304,7 +304,8 @@ fn save(
         .and_then(|_| std::fs::write(&path, bytes))
         .and_then(|_| {
             std::fs::write(
-                path.with_extension("txt"),
+                // Beside it, not over it (the input may itself end in .txt).
+                PathBuf::from(format!("{}.what.txt", path.display())),
                 format!(
                     "target {target}, case {case}, file {}\n{message}\n",
                     file.name

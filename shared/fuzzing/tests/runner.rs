@@ -56,7 +56,8 @@ fn panics_and_hangs_are_caught_counted_and_saved() {
     let options = Options {
         cases: 600,
         seed: 5,
-        timeout: Duration::from_millis(200),
+        // Long enough that a loaded machine does not turn a slow case into a hang.
+        timeout: Duration::from_millis(1500),
         seeds: out.clone(),
         out: out.clone(),
         max_hangs: 100,
@@ -86,11 +87,15 @@ fn panics_and_hangs_are_caught_counted_and_saved() {
     );
     let saved = std::fs::read(&panic.saved).expect("the crashing input is saved");
     assert_eq!(saved.first(), Some(&b'P'));
-    let hang = report
+    let hung_inputs: Vec<Vec<u8>> = report
         .failures
         .iter()
-        .find(|f| f.message.contains("no answer"))
-        .expect("the hang is recorded");
-    assert_eq!(std::fs::read(&hang.saved).unwrap().first(), Some(&b'H'));
+        .filter(|f| f.message.contains("no answer"))
+        .map(|f| std::fs::read(&f.saved).expect("the hanging input is saved"))
+        .collect();
+    assert!(
+        hung_inputs.iter().any(|b| b.first() == Some(&b'H')),
+        "the planted hang is among the hangs: {report:?}"
+    );
     let _ = std::fs::remove_dir_all(&out);
 }
