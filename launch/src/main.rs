@@ -4,6 +4,7 @@
 mod bench_cmd;
 mod correspondences_csv;
 mod demo;
+mod fuzz_cmd;
 mod locate_cmd;
 mod map_cmd;
 mod montecarlo_cmd;
@@ -64,6 +65,8 @@ enum Command {
     /// The pipeline's benchmarks: transport, per-stage latency, the deadline
     /// study, render time.
     Bench(bench_cmd::BenchArgs),
+    /// The fuzz campaign over every parser and message: no panic, no hang.
+    Fuzz(fuzz_cmd::FuzzArgs),
 }
 
 fn main() {
@@ -82,6 +85,7 @@ fn main() {
         Command::Stats(args) => pipeline::stats_cmd::run(&args),
         Command::Swap(args) => pipeline::swap_cmd::run(&args),
         Command::Bench(args) => bench_cmd::run(&args),
+        Command::Fuzz(args) => fuzz_cmd::run(&args),
     };
     if let Err(err) = result {
         eprintln!("lodestar: error: {err:#}");
