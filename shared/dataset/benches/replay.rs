@@ -46,13 +46,23 @@ fn prefetch_pass(d: &Dataset) -> Histogram<u64> {
     frames.start();
     let mut buf = vec![0u8; d.pixels()];
     let mut h = Histogram::<u64>::new(3).unwrap();
+    let mut slowest = Vec::new();
     for i in 0..d.frames.len() {
         std::thread::sleep(std::time::Duration::from_millis(100));
         let start = Instant::now();
         if frames.take(i, &mut buf).is_ok() {
-            h.record(start.elapsed().as_nanos() as u64).unwrap();
+            let ns = start.elapsed().as_nanos() as u64;
+            h.record(ns).unwrap();
+            slowest.push((ns, i));
         }
     }
+    slowest.sort_unstable_by(|a, b| b.cmp(a));
+    let named: Vec<String> = slowest
+        .iter()
+        .take(3)
+        .map(|(ns, i)| format!("frame {i} {:.3} ms", *ns as f64 / 1e6))
+        .collect();
+    println!("  slowest takes: {}", named.join(", "));
     h
 }
 
