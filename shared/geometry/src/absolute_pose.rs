@@ -13,8 +13,12 @@ use crate::error::PoseError;
 use crate::gate::{check_fix_against_prior, gate_correspondences, PosePrior};
 use crate::p3p::{check_sample, P3pSolver};
 use crate::pose::CameraPose;
-use crate::ransac::{ransac, Estimator, RansacOptions, Score};
+use crate::ransac::{ransac, Estimator, RansacOptions, Sampling, Score};
 use crate::refine::{refine_pose, RefineOptions};
+use crate::score_lanes::{self, projection, LaneData, Scoring, CHUNK};
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
 
 /// Everything `estimate_pose` can be told.
 #[derive(Clone, Copy, Debug)]
@@ -33,6 +37,8 @@ pub struct PoseOptions {
     pub fix_confidence: f64,
     /// Final Levenberg-Marquardt refinement.
     pub refine: RefineOptions,
+    /// How models are verified (vector lanes or the scalar reference).
+    pub scoring: Scoring,
 }
 
 impl Default for PoseOptions {
@@ -47,6 +53,7 @@ impl Default for PoseOptions {
             // A rejected fix is a lost measurement: only reject what is very unlikely.
             fix_confidence: 0.999,
             refine: RefineOptions::default(),
+            scoring: Scoring::F32Lanes,
         }
     }
 }
@@ -87,6 +94,10 @@ impl PoseFix {
 
 /// RANSAC's view of an absolute-pose problem: a subset of correspondences,
 /// their unit bearings, the threshold and the minimal solver.
+///
+/// Samples index `subset` (so PROSAC sees it in the caller's order, best
+/// first); models are verified over the subset in a shuffled order, as SPRT
+/// requires, with the [`Scoring`] chosen.
 pub struct AbsolutePoseEstimator<'a> {
     camera: &'a PinholeCamera,
     pixels: &'a [Vector2<f64>],
@@ -96,11 +107,19 @@ pub struct AbsolutePoseEstimator<'a> {
     threshold_sq: f64,
     solver: P3pSolver,
     inlier_buffer: Vec<usize>,
+    scoring: Scoring,
+    /// The subset's input indices in verification (shuffled) order.
+    order: Vec<usize>,
+    /// Centroid of the subset's world points (the lanes' origin).
+    origin: Vector3<f64>,
+    lanes64: LaneData<f64>,
+    lanes32: LaneData<f32>,
 }
 
 impl<'a> AbsolutePoseEstimator<'a> {
     /// An estimator over `subset` of the correspondences. `bearings[i]` must be
-    /// the unit bearing of `pixels[i]`.
+    /// the unit bearing of `pixels[i]`. `shuffle_seed` fixes the verification order.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         camera: &'a PinholeCamera,
         pixels: &'a [Vector2<f64>],
@@ -109,7 +128,27 @@ impl<'a> AbsolutePoseEstimator<'a> {
         subset: &'a [usize],
         threshold_px: f64,
         solver: P3pSolver,
+        scoring: Scoring,
+        shuffle_seed: u64,
     ) -> Self {
+        let mut order = subset.to_vec();
+        order.shuffle(&mut StdRng::seed_from_u64(shuffle_seed ^ 0x5eed_0f_0bde));
+        let origin = if subset.is_empty() {
+            Vector3::zeros()
+        } else {
+            subset.iter().map(|&i| points[i]).sum::<Vector3<f64>>() / subset.len() as f64
+        };
+        let (lanes64, lanes32) = match scoring {
+            Scoring::Scalar => Default::default(),
+            Scoring::F64Lanes => (
+                LaneData::new(pixels, points, &order, &origin),
+                Default::default(),
+            ),
+            Scoring::F32Lanes => (
+                Default::default(),
+                LaneData::new(pixels, points, &order, &origin),
+            ),
+        };
         Self {
             camera,
             pixels,
@@ -119,6 +158,11 @@ impl<'a> AbsolutePoseEstimator<'a> {
             threshold_sq: threshold_px * threshold_px,
             solver,
             inlier_buffer: Vec::with_capacity(subset.len()),
+            scoring,
+            order,
+            origin,
+            lanes64,
+            lanes32,
         }
     }
 
@@ -150,6 +194,37 @@ impl<'a> AbsolutePoseEstimator<'a> {
         ];
         (idx.map(|i| self.bearings[i]), idx.map(|i| self.points[i]))
     }
+
+    /// The scalar reference: one point at a time, chunks of [`CHUNK`] reported.
+    fn score_scalar(
+        &self,
+        pose: &CameraPose,
+        bound: &Score,
+        keep: &mut dyn FnMut(usize, usize) -> bool,
+    ) -> Option<Score> {
+        let mut inliers = 0;
+        let mut cost = 0.0;
+        for chunk in self.order.chunks(CHUNK) {
+            let mut consistent = 0;
+            for &i in chunk {
+                let e = self.error_sq(pose, i);
+                if e < self.threshold_sq {
+                    consistent += 1;
+                    cost += e;
+                } else {
+                    cost += self.threshold_sq;
+                }
+            }
+            inliers += consistent;
+            if !keep(consistent, chunk.len()) {
+                return None;
+            }
+            if cost > bound.cost {
+                break;
+            }
+        }
+        Some(Score { inliers, cost })
+    }
 }
 
 impl Estimator for AbsolutePoseEstimator<'_> {
@@ -171,21 +246,35 @@ impl Estimator for AbsolutePoseEstimator<'_> {
     }
 
     fn score(&self, pose: &CameraPose, bound: &Score) -> Score {
-        let mut inliers = 0;
-        let mut cost = 0.0;
-        for &i in self.subset {
-            let e = self.error_sq(pose, i);
-            if e < self.threshold_sq {
-                inliers += 1;
-                cost += e;
-            } else {
-                cost += self.threshold_sq;
+        self.score_sequential(pose, bound, &mut |_, _| true)
+            .expect("a test that keeps every chunk")
+    }
+
+    fn score_sequential(
+        &self,
+        pose: &CameraPose,
+        bound: &Score,
+        keep: &mut dyn FnMut(usize, usize) -> bool,
+    ) -> Option<Score> {
+        let p = || projection(self.camera, pose, &self.origin);
+        match self.scoring {
+            Scoring::Scalar => self.score_scalar(pose, bound, keep),
+            Scoring::F64Lanes => {
+                score_lanes::score(&self.lanes64, &p(), self.threshold_sq, bound.cost, keep)
             }
-            if cost > bound.cost {
-                break;
+            Scoring::F32Lanes => {
+                score_lanes::score(&self.lanes32, &p(), self.threshold_sq, bound.cost, keep)
             }
         }
-        Score { inliers, cost }
+    }
+
+    fn inlier_flags(&self, pose: &CameraPose, flags: &mut Vec<bool>) {
+        flags.clear();
+        flags.extend(
+            self.subset
+                .iter()
+                .map(|&i| self.error_sq(pose, i) < self.threshold_sq),
+        );
     }
 
     fn local_optimize(&mut self, pose: &CameraPose, _score: &Score) -> Option<CameraPose> {
@@ -242,6 +331,21 @@ pub fn estimate_pose(
     options: &PoseOptions,
     prior: Option<&PosePrior>,
 ) -> Result<PoseFix, PoseError> {
+    estimate_pose_ranked(camera, pixels, points, None, options, prior)
+}
+
+/// [`estimate_pose`] with a quality per correspondence (`quality[i]`, lower
+/// is better, e.g. the ratio-test distance ratio). With
+/// [`Sampling::Progressive`] RANSAC then samples best first (PROSAC); with
+/// uniform sampling, or without `quality`, the order is ignored.
+pub fn estimate_pose_ranked(
+    camera: &PinholeCamera,
+    pixels: &[Vector2<f64>],
+    points: &[Vector3<f64>],
+    quality: Option<&[f64]>,
+    options: &PoseOptions,
+    prior: Option<&PosePrior>,
+) -> Result<PoseFix, PoseError> {
     if !camera.is_valid() {
         return Err(PoseError::InvalidCamera);
     }
@@ -270,7 +374,22 @@ pub fn estimate_pose(
         });
     }
 
-    let subset: Vec<usize> = match prior {
+    if let Some(q) = quality {
+        if q.len() != pixels.len() {
+            return Err(PoseError::QualityLength {
+                quality: q.len(),
+                pixels: pixels.len(),
+            });
+        }
+        if let Some(index) = q.iter().position(|v| !v.is_finite()) {
+            return Err(PoseError::NonFinite {
+                index,
+                what: "match quality",
+            });
+        }
+    }
+
+    let mut subset: Vec<usize> = match prior {
         Some(prior) => {
             prior.validate()?;
             let kept = gate_correspondences(camera, prior, pixels, points, options.gate_confidence);
@@ -284,6 +403,15 @@ pub fn estimate_pose(
         }
         None => (0..pixels.len()).collect(),
     };
+    let progressive = matches!(options.ransac.sampling, Sampling::Progressive { .. });
+    let mut ransac_options = options.ransac;
+    match quality {
+        // PROSAC draws from the front of the subset: best first (stable, so ties keep input order).
+        Some(q) if progressive => subset.sort_by(|&a, &b| q[a].total_cmp(&q[b])),
+        // Without a ranking there is nothing to progress through.
+        None if progressive => ransac_options.sampling = Sampling::Uniform,
+        _ => {}
+    }
     let bearings: Vec<Vector3<f64>> = pixels.iter().map(|c| camera.unit_bearing(c)).collect();
 
     let mut estimator = AbsolutePoseEstimator::new(
@@ -294,8 +422,10 @@ pub fn estimate_pose(
         &subset,
         options.threshold_px,
         options.solver,
+        options.scoring,
+        options.ransac.seed,
     );
-    let outcome = ransac(&mut estimator, &options.ransac);
+    let outcome = ransac(&mut estimator, &ransac_options);
     let required = options.min_inliers.max(4);
     let Some(best) = outcome.model else {
         if outcome.degenerate_samples == outcome.iterations {

@@ -20,12 +20,20 @@ pub enum PoseError {
         /// Number of world points.
         points: usize,
     },
+    /// The match-quality list does not pair up with the pixels.
+    #[error("{quality} match qualities but {pixels} pixels: the lists must pair up")]
+    QualityLength {
+        /// Number of qualities.
+        quality: usize,
+        /// Number of pixels.
+        pixels: usize,
+    },
     /// A NaN or infinite coordinate.
     #[error("correspondence {index}: {what} is not finite")]
     NonFinite {
         /// Index of the correspondence.
         index: usize,
-        /// Which part: "pixel" or "world point".
+        /// Which part: "pixel", "world point" or "match quality".
         what: &'static str,
     },
     /// The camera intrinsics are not usable.

@@ -9,7 +9,10 @@
 //! - [`p3p_karpenko`] (the paper's bisection method) and [`p3p_lambda_twist`]
 //!   (closed form), behind one calling shape in [`p3p`].
 //! - [`ransac`]: RANSAC generic over an [`ransac::Estimator`], tested with an
-//!   integer model; [`absolute_pose`] is the small adapter for poses.
+//!   integer model; [`absolute_pose`] is the small adapter for poses. For
+//!   high outlier ratios: [`sprt`] (early rejection of bad models, Chum and
+//!   Matas), [`prosac`] (progressive sampling by match quality) and
+//!   [`score_lanes`] (verification in f64/f32 vector lanes).
 //! - [`refine`]: LM on the reprojection error, with the fix's covariance.
 //! - [`gate`]: the section 5 gate against the filter's prediction.
 //!
@@ -26,15 +29,20 @@ pub mod p3p;
 pub mod p3p_karpenko;
 pub mod p3p_lambda_twist;
 pub mod pose;
+pub mod prosac;
 pub mod ransac;
 pub mod refine;
+pub mod score_lanes;
+pub mod sprt;
 
-pub use absolute_pose::{estimate_pose, PoseFix, PoseOptions};
+pub use absolute_pose::{estimate_pose, estimate_pose_ranked, PoseFix, PoseOptions};
 pub use bearings::{fix_bearings, tangent_sigmas, FixBearing, FixNoise};
 pub use camera::{azimuth_elevation, PinholeCamera};
 pub use error::PoseError;
 pub use gate::PosePrior;
 pub use p3p::P3pSolver;
 pub use pose::CameraPose;
-pub use ransac::RansacOptions;
+pub use ransac::{RansacOptions, Sampling};
 pub use refine::RefineOptions;
+pub use score_lanes::Scoring;
+pub use sprt::SprtOptions;

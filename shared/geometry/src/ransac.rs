@@ -7,11 +7,21 @@
 //! after `N(p) = log(1 - p) / log(1 - w^s)` samples, re-computed as the best
 //! inlier ratio `w` grows (the paper's formula with sample size `s = 3`).
 //!
+//! Two switches serve high outlier ratios, each on its own:
+//! - [`RansacOptions::sprt`]: verification by Wald's sequential test
+//!   ([`crate::sprt`]), which rejects most bad models after a few tens of
+//!   points, with the stopping rule that accounts for the good ones it rejects;
+//! - [`Sampling::Progressive`]: PROSAC ([`crate::prosac`]) when the estimator's
+//!   data are sorted by match quality, best first.
+//!
 //! The estimator owns the data and the threshold; this module never looks at
 //! them, which is why it can be tested with a model that is a plain integer.
 
 use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
+
+use crate::prosac::{draw_distinct, min_nonrandom_support, ProsacSampler};
+use crate::sprt::{Sprt, SprtOptions};
 
 /// What RANSAC needs from a model family.
 pub trait Estimator {
@@ -31,6 +41,27 @@ pub trait Estimator {
     /// Scores a model. May stop early and return any score worse than `bound`
     /// once its cost exceeds `bound.cost`.
     fn score(&self, model: &Self::Model, bound: &Score) -> Score;
+    /// Scores a model as [`Estimator::score`] does while reporting each
+    /// chunk of points verified to `keep` (points consistent, points in the
+    /// chunk); returns `None` as soon as `keep` returns false. SPRT needs the
+    /// points verified in random order: an estimator whose data are sorted
+    /// must verify them in a shuffled order. The default verifies everything
+    /// in one chunk.
+    fn score_sequential(
+        &self,
+        model: &Self::Model,
+        bound: &Score,
+        keep: &mut dyn FnMut(usize, usize) -> bool,
+    ) -> Option<Score> {
+        let score = self.score(model, bound);
+        keep(score.inliers, self.num_data()).then_some(score)
+    }
+    /// Sets `flags[i]` to whether data point `i` (sample index order) is an
+    /// inlier of `model`; PROSAC's termination needs it. The default leaves
+    /// `flags` empty, and PROSAC then stops by RANSAC's rule alone.
+    fn inlier_flags(&self, _model: &Self::Model, flags: &mut Vec<bool>) {
+        flags.clear();
+    }
     /// Local optimisation of a new best model; `None` if it does not apply.
     fn local_optimize(&mut self, _model: &Self::Model, _score: &Score) -> Option<Self::Model> {
         None
@@ -59,6 +90,28 @@ impl Score {
     }
 }
 
+/// How RANSAC draws its minimal samples.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Sampling {
+    /// Every sample uniformly from all data.
+    Uniform,
+    /// PROSAC over data sorted best first, uniform after `growth_samples`
+    /// samples (`T_N`).
+    Progressive {
+        /// `T_N`: samples over which the drawing set grows to all data.
+        growth_samples: u64,
+    },
+}
+
+impl Sampling {
+    /// PROSAC with `T_N = 20000`, the samples uniform RANSAC would need at
+    /// about 20% inliers and p = 0.9999 (about 1150 are needed at 20%, so the
+    /// top of the ranking is well explored before the fallback).
+    pub const PROGRESSIVE: Sampling = Sampling::Progressive {
+        growth_samples: 20_000,
+    };
+}
+
 /// How long RANSAC runs and how it draws samples.
 #[derive(Clone, Copy, Debug)]
 pub struct RansacOptions {
@@ -72,6 +125,11 @@ pub struct RansacOptions {
     pub seed: u64,
     /// Run the estimator's local optimisation on each new best model.
     pub local_optimization: bool,
+    /// Verify models with SPRT (early rejection of bad models); `None` scores
+    /// every model on every point (up to MSAC's cost bound).
+    pub sprt: Option<SprtOptions>,
+    /// Uniform or progressive (PROSAC) sampling.
+    pub sampling: Sampling,
 }
 
 impl Default for RansacOptions {
@@ -82,6 +140,8 @@ impl Default for RansacOptions {
             max_iterations: 10_000,
             seed: 0x10de_57a2,
             local_optimization: true,
+            sprt: Some(SprtOptions::default()),
+            sampling: Sampling::Uniform,
         }
     }
 }
@@ -99,6 +159,8 @@ pub struct RansacResult<M> {
     pub degenerate_samples: usize,
     /// Models scored.
     pub models_scored: usize,
+    /// Models rejected by SPRT before all points were verified.
+    pub models_rejected_early: usize,
 }
 
 /// The paper's `N(p) = log(1 - p) / log(1 - w^s)`, at least 1, capped by `max`.
@@ -123,6 +185,17 @@ pub fn required_iterations(
     }
 }
 
+/// Where the samples come from: uniform, or PROSAC with its termination state.
+enum Sampler {
+    Uniform,
+    Progressive {
+        sampler: ProsacSampler,
+        /// `n*` and `k(n*)` of PROSAC's termination, from the best model.
+        stop_at: Option<(usize, u64)>,
+        flags: Vec<bool>,
+    },
+}
+
 /// Runs RANSAC over `estimator`.
 pub fn ransac<E: Estimator>(estimator: &mut E, options: &RansacOptions) -> RansacResult<E::Model> {
     let n = estimator.num_data();
@@ -133,6 +206,7 @@ pub fn ransac<E: Estimator>(estimator: &mut E, options: &RansacOptions) -> Ransa
         iterations: 0,
         degenerate_samples: 0,
         models_scored: 0,
+        models_rejected_early: 0,
     };
     if n < s || s == 0 {
         return result;
@@ -141,22 +215,77 @@ pub fn ransac<E: Estimator>(estimator: &mut E, options: &RansacOptions) -> Ransa
     let mut sample = vec![0usize; s];
     let mut models = Vec::new();
     let mut required = options.max_iterations;
+    let mut sprt = options.sprt.map(Sprt::new);
+    let mut sampler = match options.sampling {
+        Sampling::Uniform => Sampler::Uniform,
+        Sampling::Progressive { growth_samples } => Sampler::Progressive {
+            sampler: ProsacSampler::new(n, s, growth_samples),
+            stop_at: None,
+            flags: Vec::new(),
+        },
+    };
+    let log_miss_target = (1.0 - options.confidence).ln();
 
-    while result.iterations < required.max(options.min_iterations)
-        && result.iterations < options.max_iterations
-    {
+    loop {
+        let plain_done = match &sprt {
+            // Chum & Matas 2008 sec. 5: stop once η ≤ 1 - p.
+            Some(sprt) => {
+                result.model.is_some()
+                    && sprt.log_miss_probability(result.score.inliers as f64 / n as f64, s)
+                        <= log_miss_target
+            }
+            None => result.iterations >= required,
+        };
+        // PROSAC's maximality (sec. 2.3) on n*; with SPRT each good sample
+        // survives the test with probability 1 - 1/A, which the count discounts.
+        let prosac_done = match &sampler {
+            Sampler::Progressive {
+                sampler, stop_at, ..
+            } => stop_at.is_some_and(|(n_star, k)| {
+                let survive = sprt.as_ref().map_or(1.0, |t| 1.0 - 1.0 / t.threshold());
+                sampler.samples_within(n_star) as f64 * survive >= k as f64
+            }),
+            Sampler::Uniform => false,
+        };
+        let done = result.iterations >= options.max_iterations
+            || (result.iterations >= options.min_iterations && (plain_done || prosac_done));
+        if done {
+            break;
+        }
         result.iterations += 1;
-        draw_sample(&mut rng, n, &mut sample);
+        match &mut sampler {
+            Sampler::Uniform => draw_distinct(&mut rng, n, &mut sample),
+            Sampler::Progressive { sampler, .. } => sampler.draw(&mut rng, &mut sample),
+        }
         if estimator.is_degenerate(&sample) {
             result.degenerate_samples += 1;
             continue;
         }
         estimator.generate_models(&sample, &mut models);
+        if let Some(sprt) = &mut sprt {
+            sprt.sample_verified(models.len());
+        }
         let mut improved = false;
         for model in &models {
             result.models_scored += 1;
-            let score = estimator.score(model, &result.score);
-            if score.is_better_than(&result.score) {
+            let score = match &mut sprt {
+                None => Some(estimator.score(model, &result.score)),
+                Some(sprt) => {
+                    let (mut log_lambda, mut consistent, mut tested) = (0.0, 0, 0);
+                    let test: &Sprt = sprt;
+                    let outcome = estimator.score_sequential(model, &result.score, &mut |c, t| {
+                        consistent += c;
+                        tested += t;
+                        test.keep(&mut log_lambda, c, t)
+                    });
+                    if outcome.is_none() {
+                        result.models_rejected_early += 1;
+                        sprt.rejected(consistent, tested);
+                    }
+                    outcome
+                }
+            };
+            if let Some(score) = score.filter(|s| s.is_better_than(&result.score)) {
                 result.score = score;
                 result.model = Some(model.clone());
                 improved = true;
@@ -177,21 +306,50 @@ pub fn ransac<E: Estimator>(estimator: &mut E, options: &RansacOptions) -> Ransa
         }
         let w = result.score.inliers as f64 / n as f64;
         required = required_iterations(options.confidence, w, s, options.max_iterations);
+        if let Some(sprt) = &mut sprt {
+            sprt.new_best(w);
+        }
+        if let Sampler::Progressive { stop_at, flags, .. } = &mut sampler {
+            let beta = sprt.as_ref().map_or(0.01, |t| t.estimates().1);
+            let best = result.model.as_ref().expect("improved implies a model");
+            estimator.inlier_flags(best, flags);
+            *stop_at = prosac_stop(flags, s, beta, options);
+        }
     }
     result
 }
 
-/// Fills `sample` with distinct indices below `n` (rejection sampling: `s` is tiny).
-fn draw_sample(rng: &mut StdRng, n: usize, sample: &mut [usize]) {
-    for k in 0..sample.len() {
-        loop {
-            let candidate = rng.random_range(0..n);
-            if !sample[..k].contains(&candidate) {
-                sample[k] = candidate;
-                break;
-            }
+/// PROSAC's termination target `(n*, k(n*))` for the best model's inlier
+/// flags in sorted order (sec. 2.3): among the prefixes whose support passes
+/// the non-randomness test (`ψ = 0.05`), the one needing the fewest samples.
+fn prosac_stop(
+    flags: &[bool],
+    s: usize,
+    beta: f64,
+    options: &RansacOptions,
+) -> Option<(usize, u64)> {
+    let mut best: Option<(usize, u64)> = None;
+    let mut support = 0usize;
+    for (i, &inlier) in flags.iter().enumerate() {
+        support += usize::from(inlier);
+        let prefix = i + 1;
+        if prefix < s + 1 || !inlier {
+            continue;
+        }
+        let k = required_iterations(
+            options.confidence,
+            support as f64 / prefix as f64,
+            s,
+            options.max_iterations,
+        ) as u64;
+        if best.is_some_and(|(_, kb)| kb <= k) {
+            continue;
+        }
+        if support >= min_nonrandom_support(prefix, s, beta, 0.05) {
+            best = Some((prefix, k));
         }
     }
+    best
 }
 
 #[cfg(test)]
@@ -226,9 +384,21 @@ mod tests {
                 cost: (self.data.len() - inliers) as f64,
             }
         }
+        fn inlier_flags(&self, model: &i64, flags: &mut Vec<bool>) {
+            flags.clear();
+            flags.extend(self.data.iter().map(|d| d == model));
+        }
         fn local_optimize(&mut self, model: &i64, _score: &Score) -> Option<i64> {
             self.lo_calls += 1;
             Some(*model)
+        }
+    }
+
+    /// Plain RANSAC: no SPRT, uniform sampling.
+    fn plain() -> RansacOptions {
+        RansacOptions {
+            sprt: None,
+            ..Default::default()
         }
     }
 
@@ -244,7 +414,7 @@ mod tests {
             data: data_with_inlier_ratio(50, 50),
             lo_calls: 0,
         };
-        let r = ransac(&mut est, &RansacOptions::default());
+        let r = ransac(&mut est, &plain());
         assert_eq!(r.model, Some(7));
         // The 50 copies of 7, and none of the 50 distinct outliers.
         assert_eq!(r.score.inliers, 50);
@@ -261,7 +431,7 @@ mod tests {
                 data: data_with_inlier_ratio(inl, 100 - inl),
                 lo_calls: 0,
             };
-            ransac(&mut est, &RansacOptions::default()).iterations
+            ransac(&mut est, &plain()).iterations
         };
         assert!(run(90) < run(50));
         assert!(run(50) < run(20));
@@ -275,7 +445,7 @@ mod tests {
         };
         let opts = RansacOptions {
             max_iterations: 50,
-            ..Default::default()
+            ..plain()
         };
         let r = ransac(&mut est, &opts);
         assert!(r.model.is_none());
@@ -303,5 +473,80 @@ mod tests {
         let rb = ransac(&mut b, &RansacOptions::default());
         assert_eq!(ra.iterations, rb.iterations);
         assert_eq!(ra.models_scored, rb.models_scored);
+    }
+
+    #[test]
+    fn sprt_rejects_bad_models_early_and_stops_no_sooner_than_plain_ransac() {
+        let mk = || IntegerEstimator {
+            data: data_with_inlier_ratio(20, 80),
+            lo_calls: 0,
+        };
+        let plain_run = ransac(&mut mk(), &plain());
+        let mut est = mk();
+        let r = ransac(&mut est, &RansacOptions::default());
+        assert_eq!(r.model, Some(7));
+        assert_eq!(r.score.inliers, 20);
+        // Almost every model is an outlier value (1 consistent point of 100):
+        // SPRT rejects those before the end of the data.
+        assert!(
+            r.models_rejected_early * 10 >= r.models_scored * 7,
+            "{} of {} rejected early",
+            r.models_rejected_early,
+            r.models_scored
+        );
+        // Good samples may be rejected (probability 1/A each), so the
+        // modified stopping rule asks for at least as many samples.
+        assert!(r.iterations >= plain_run.iterations);
+        // ... but not wildly more: 1/A is small once ε is known.
+        assert!(r.iterations <= 2 * plain_run.iterations + 5);
+    }
+
+    #[test]
+    fn prosac_exploits_a_good_ranking_and_survives_a_bad_one() {
+        // 15% inliers. Good ranking: the inliers first; bad: the inliers last.
+        let mut good: Vec<i64> = std::iter::repeat_n(7, 30).collect();
+        good.extend((0..170).map(|i| 1000 + i));
+        let mut bad = good.clone();
+        bad.reverse();
+        // T_N = 2000: with one-point samples each of the 200 points leads
+        // 10 samples, then sampling is uniform, well within max_iterations.
+        let opts = RansacOptions {
+            sampling: Sampling::Progressive {
+                growth_samples: 2000,
+            },
+            ..plain()
+        };
+        let uniform = ransac(
+            &mut IntegerEstimator {
+                data: good.clone(),
+                lo_calls: 0,
+            },
+            &plain(),
+        );
+        let ranked = ransac(
+            &mut IntegerEstimator {
+                data: good,
+                lo_calls: 0,
+            },
+            &opts,
+        );
+        assert_eq!(ranked.model, Some(7));
+        // The first sample is the top point, an inlier; the prefix n* = 30 is
+        // all inliers, so PROSAC's maximality is met at once.
+        assert!(
+            ranked.iterations * 5 <= uniform.iterations,
+            "PROSAC {} against uniform {}",
+            ranked.iterations,
+            uniform.iterations
+        );
+        let reversed = ransac(
+            &mut IntegerEstimator {
+                data: bad,
+                lo_calls: 0,
+            },
+            &opts,
+        );
+        assert_eq!(reversed.model, Some(7));
+        assert_eq!(reversed.score.inliers, 30);
     }
 }

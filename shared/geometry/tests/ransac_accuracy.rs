@@ -14,8 +14,10 @@
 //! semi-axis, printed by the test.
 
 use lodestar_geometry::refine::{refine_pose, RefineOptions};
-use lodestar_geometry::{estimate_pose, PoseOptions};
-use lodestar_synthetic::{generate_scene, noisy_prior, rng_for, Scene, SceneSpec};
+use lodestar_geometry::{
+    estimate_pose, estimate_pose_ranked, PoseOptions, Sampling, Scoring, SprtOptions,
+};
+use lodestar_synthetic::{generate_scene, match_ratios, noisy_prior, rng_for, Scene, SceneSpec};
 use nalgebra::Matrix3;
 
 const FRAMES: usize = 60;
@@ -44,7 +46,22 @@ fn cramer_rao_centre(scene: &Scene, sigma: f64) -> Matrix3<f64> {
     r.centre_covariance().expect("well-determined") * (sigma * sigma / residual_sigma_sq)
 }
 
+/// What one configuration did over the frames of [`run_with`].
+#[derive(Debug)]
+#[allow(dead_code)]
+struct Outcome {
+    iterations_mean: f64,
+    models_scored: usize,
+}
+
 fn run(outlier_ratio: f64) {
+    run_with(outlier_ratio, &PoseOptions::default(), false);
+}
+
+/// Fixes on `FRAMES` seeded scenes with `base` options (the seed set per
+/// frame), asserting the Cramér-Rao consistency below; `ranked` passes
+/// each scene's match ratios (for PROSAC).
+fn run_with(outlier_ratio: f64, base: &PoseOptions, ranked: bool) -> Outcome {
     let spec = SceneSpec {
         outlier_ratio,
         ..Default::default()
@@ -56,12 +73,24 @@ fn run(outlier_ratio: f64) {
     let mut worst_error_m: f64 = 0.0;
     let mut missed_inliers = 0;
     let mut true_inliers = 0;
+    let (mut iterations, mut models_scored) = (0, 0);
     for frame in 0..FRAMES {
         let scene = generate_scene(&spec, &mut rng);
-        let mut options = PoseOptions::default();
+        // Drawn from their own generator, so every configuration sees the same scenes.
+        let quality = match_ratios(&scene, &mut rng_for(&format!("quality_{frame}")));
+        let mut options = *base;
         options.ransac.seed = frame as u64;
-        let fix = estimate_pose(&scene.camera, &scene.pixels, &scene.points, &options, None)
-            .unwrap_or_else(|e| panic!("frame {frame}: {e}"));
+        let fix = estimate_pose_ranked(
+            &scene.camera,
+            &scene.pixels,
+            &scene.points,
+            ranked.then_some(quality.as_slice()),
+            &options,
+            None,
+        )
+        .unwrap_or_else(|e| panic!("frame {frame}: {e}"));
+        iterations += fix.iterations;
+        models_scored += fix.models_scored;
         let cov = cramer_rao_centre(&scene, spec.pixel_noise);
         let err = fix.pose.centre - scene.truth.centre;
         let d2 = (err.transpose() * cov.try_inverse().unwrap() * err)[(0, 0)];
@@ -77,10 +106,11 @@ fn run(outlier_ratio: f64) {
         missed_inliers += n_true - found_true;
     }
     let nees = nees_sum / FRAMES as f64;
+    let iterations_mean = iterations as f64 / FRAMES as f64;
     println!(
         "{:.0}% outliers: NEES {nees:.2} (expect 3), {outside}/{FRAMES} outside the 99.9% ellipsoid, \
          largest 99.9% semi-axis {worst_axis_m:.1} m, largest error {worst_error_m:.2} m, \
-         {:.2}% of true inliers missed",
+         {:.2}% of true inliers missed, {iterations_mean:.0} iterations a frame",
         outlier_ratio * 100.0,
         100.0 * missed_inliers as f64 / true_inliers as f64
     );
@@ -97,6 +127,60 @@ fn run(outlier_ratio: f64) {
     // A 3 px threshold keeps 98.9% of 1 px-noise inliers (χ²₂ at 9): allow 2%
     // (measured 1.11% missed at 50% outliers, 1.37% at 80%).
     assert!(missed_inliers as f64 <= 0.02 * true_inliers as f64);
+    Outcome {
+        iterations_mean,
+        models_scored,
+    }
+}
+
+/// The RANSAC before SPRT, lanes and PROSAC: every point scored one at a time.
+fn baseline() -> PoseOptions {
+    let mut o = PoseOptions {
+        scoring: Scoring::Scalar,
+        ..Default::default()
+    };
+    o.ransac.sprt = None;
+    o
+}
+
+#[test]
+fn baseline_recovers_the_pose_at_85_percent_outliers() {
+    run_with(0.85, &baseline(), false);
+}
+
+#[test]
+fn sprt_keeps_the_accuracy_at_85_percent_outliers() {
+    let mut o = baseline();
+    o.ransac.sprt = Some(SprtOptions::default());
+    run_with(0.85, &o, false);
+}
+
+#[test]
+fn lanes_keep_the_accuracy_at_85_percent_outliers() {
+    for scoring in [Scoring::F64Lanes, Scoring::F32Lanes] {
+        let o = PoseOptions {
+            scoring,
+            ..baseline()
+        };
+        run_with(0.85, &o, false);
+    }
+}
+
+#[test]
+fn prosac_keeps_the_accuracy_and_needs_fewer_samples_at_85_percent_outliers() {
+    let mut o = PoseOptions::default();
+    o.ransac.sampling = Sampling::PROGRESSIVE;
+    let prosac = run_with(0.85, &o, true);
+    let uniform = run_with(0.85, &PoseOptions::default(), true);
+    println!("iterations: PROSAC {prosac:?}, uniform {uniform:?}");
+    // With informative match ratios the top of the ranking is mostly
+    // inliers, so PROSAC meets its termination with far fewer samples.
+    assert!(
+        prosac.iterations_mean * 3.0 <= uniform.iterations_mean,
+        "PROSAC {:.0} against uniform {:.0} iterations",
+        prosac.iterations_mean,
+        uniform.iterations_mean
+    );
 }
 
 #[test]

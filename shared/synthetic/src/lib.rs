@@ -313,3 +313,21 @@ pub fn noisy_prior(
         pixel_sigma,
     }
 }
+
+/// Ratio-test distance ratios (lower is better) for a scene's matches, as
+/// a detector's matcher would report them: Lowe (2004, fig. 11) measured the
+/// ratio of nearest to second-nearest descriptor distance peaking near 0.4
+/// for correct matches and near 0.9 for wrong ones, with a wide overlap.
+/// Correct matches draw from N(0.45, 0.15²), wrong ones from N(0.8, 0.12²),
+/// clamped to [0.05, 1]. Drawn from `rng` after the scene, so the scene's own
+/// draws do not change.
+pub fn match_ratios(scene: &Scene, rng: &mut impl Rng) -> Vec<f64> {
+    scene
+        .is_inlier
+        .iter()
+        .map(|&inlier| {
+            let (mean, sd) = if inlier { (0.45, 0.15) } else { (0.8, 0.12) };
+            (mean + sd * normal(rng)).clamp(0.05, 1.0)
+        })
+        .collect()
+}
