@@ -6,6 +6,8 @@
 //! Levenberg-Marquardt over its inliers, and finally rejects a fix that
 //! contradicts the prediction.
 
+use std::cell::Cell;
+
 use nalgebra::{Matrix3, Matrix6, Vector2, Vector3};
 
 use crate::camera::PinholeCamera;
@@ -114,6 +116,8 @@ pub struct AbsolutePoseEstimator<'a> {
     origin: Vector3<f64>,
     lanes64: LaneData<f64>,
     lanes32: LaneData<f32>,
+    /// Models verified so far: each starts at its own chunk of the order.
+    verified: Cell<usize>,
 }
 
 impl<'a> AbsolutePoseEstimator<'a> {
@@ -163,7 +167,17 @@ impl<'a> AbsolutePoseEstimator<'a> {
             origin,
             lanes64,
             lanes32,
+            verified: Cell::new(0),
         }
+    }
+
+    /// The chunk the next verification starts at. Each model starts
+    /// elsewhere in the shuffled order (a stride of 7919 chunks, a prime),
+    /// so a run of outliers in the order cannot make SPRT reject every model.
+    fn next_start_chunk(&self) -> usize {
+        let k = self.verified.get();
+        self.verified.set(k.wrapping_add(1));
+        k.wrapping_mul(7919) % self.order.len().div_ceil(CHUNK).max(1)
     }
 
     /// Squared reprojection error of correspondence `i`, infinite behind the camera.
@@ -204,7 +218,11 @@ impl<'a> AbsolutePoseEstimator<'a> {
     ) -> Option<Score> {
         let mut inliers = 0;
         let mut cost = 0.0;
-        for chunk in self.order.chunks(CHUNK) {
+        let n = self.order.len();
+        let chunks = n.div_ceil(CHUNK);
+        let start = self.next_start_chunk();
+        for c in (start..chunks).chain(0..start) {
+            let chunk = &self.order[c * CHUNK..n.min((c + 1) * CHUNK)];
             let mut consistent = 0;
             for &i in chunk {
                 let e = self.error_sq(pose, i);
@@ -257,13 +275,16 @@ impl Estimator for AbsolutePoseEstimator<'_> {
         keep: &mut dyn FnMut(usize, usize) -> bool,
     ) -> Option<Score> {
         let p = || projection(self.camera, pose, &self.origin);
+        let (thr, cost) = (self.threshold_sq, bound.cost);
         match self.scoring {
             Scoring::Scalar => self.score_scalar(pose, bound, keep),
             Scoring::F64Lanes => {
-                score_lanes::score(&self.lanes64, &p(), self.threshold_sq, bound.cost, keep)
+                let start = self.next_start_chunk();
+                score_lanes::score(&self.lanes64, &p(), thr, cost, start, keep)
             }
             Scoring::F32Lanes => {
-                score_lanes::score(&self.lanes32, &p(), self.threshold_sq, bound.cost, keep)
+                let start = self.next_start_chunk();
+                score_lanes::score(&self.lanes32, &p(), thr, cost, start, keep)
             }
         }
     }

@@ -175,25 +175,28 @@ fn tally<T: Lane>(e: &[T], threshold_sq: T) -> (usize, T) {
     (inliers, cost)
 }
 
-/// The MSAC score of the projection `p` over `data`, chunk by chunk: after
-/// each chunk `keep(consistent, tested)` may reject the model (`None`), and
-/// the scoring stops with a worse-than-bound score once the cost passes
-/// `bound_cost`.
+/// The MSAC score of the projection `p` over `data`, chunk by chunk from
+/// chunk `start_chunk` on, wrapping round: after each chunk
+/// `keep(consistent, tested)` may reject the model (`None`), and the scoring
+/// stops with a worse-than-bound score once the cost passes `bound_cost`.
 pub fn score<T: Lane>(
     data: &LaneData<T>,
     p: &[[f64; 4]; 3],
     threshold_sq: f64,
     bound_cost: f64,
+    start_chunk: usize,
     keep: &mut dyn FnMut(usize, usize) -> bool,
 ) -> Option<Score> {
     let p: [[T; 4]; 3] = p.map(|row| row.map(T::from_f64));
     let thr = T::from_f64(threshold_sq);
     let n = data.len();
+    let chunks = n.div_ceil(CHUNK);
+    let start_chunk = if chunks == 0 { 0 } else { start_chunk % chunks };
     let mut inliers = 0usize;
     let mut cost = 0.0f64;
     let mut e = [T::ZERO; CHUNK];
-    let mut start = 0;
-    while start < n {
+    for c in (start_chunk..chunks).chain(0..start_chunk) {
+        let start = c * CHUNK;
         let len = CHUNK.min(n - start);
         let range = start..start + len;
         let (c_in, c_cost) = if len == CHUNK {
@@ -227,7 +230,6 @@ pub fn score<T: Lane>(
         };
         inliers += c_in;
         cost += c_cost.to_f64();
-        start += len;
         if !keep(c_in, len) {
             return None;
         }
@@ -309,8 +311,8 @@ mod tests {
             let want = scalar_score(&camera, &pose, &pixels, &points, thr);
             let d64 = LaneData::<f64>::new(&pixels, &points, &order, &origin);
             let d32 = LaneData::<f32>::new(&pixels, &points, &order, &origin);
-            let s64 = score(&d64, &p, thr, f64::INFINITY, &mut |_, _| true).unwrap();
-            let s32 = score(&d32, &p, thr, f64::INFINITY, &mut |_, _| true).unwrap();
+            let s64 = score(&d64, &p, thr, f64::INFINITY, 5, &mut |_, _| true).unwrap();
+            let s32 = score(&d32, &p, thr, f64::INFINITY, 0, &mut |_, _| true).unwrap();
             assert_eq!(s64.inliers, want.inliers, "f64 at d² = {thr}");
             assert_eq!(s32.inliers, want.inliers, "f32 at d² = {thr}");
             assert!((s64.cost - want.cost).abs() < 1e-9 * want.cost);
@@ -327,7 +329,7 @@ mod tests {
         let p = projection(&camera, &pose, &origin);
         let d = LaneData::<f32>::new(&pixels, &points, &order, &origin);
         let (mut tested, mut chunks) = (0, 0);
-        score(&d, &p, 9.0, f64::INFINITY, &mut |_, t| {
+        score(&d, &p, 9.0, f64::INFINITY, 3, &mut |_, t| {
             tested += t;
             chunks += 1;
             true
@@ -336,7 +338,7 @@ mod tests {
         assert_eq!(tested, pixels.len());
         assert_eq!(chunks, pixels.len().div_ceil(CHUNK));
         let mut calls = 0;
-        let rejected = score(&d, &p, 9.0, f64::INFINITY, &mut |_, _| {
+        let rejected = score(&d, &p, 9.0, f64::INFINITY, 3, &mut |_, _| {
             calls += 1;
             calls < 3
         });

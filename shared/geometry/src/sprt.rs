@@ -53,6 +53,9 @@ pub struct SprtOptions {
     /// A new test is designed when `δ`'s estimate moves by more than this
     /// fraction of the value the current test uses.
     pub redesign_change: f64,
+    /// Least `A` used, whatever the optimum says: by Wald's bound a test
+    /// rejects a good model with probability at most `1/A`.
+    pub min_threshold: f64,
 }
 
 impl Default for SprtOptions {
@@ -66,6 +69,11 @@ impl Default for SprtOptions {
             initial_epsilon: 0.1,
             initial_delta: 0.01,
             redesign_change: 0.1,
+            // At most 5% of good models rejected. The optimal A for cheap
+            // verification is near 8 here (12%), and PROSAC's first samples,
+            // mostly good, are too valuable to lose one in eight: a lost good
+            // model also counts toward δ and weakens every later test.
+            min_threshold: 20.0,
         }
     }
 }
@@ -161,8 +169,7 @@ impl Sprt {
             }
             a = next;
         }
-        // A below 1 would reject before any point is seen.
-        let a = a.max(1.0 + f64::EPSILON);
+        let a = a.max(self.options.min_threshold).max(1.0 + f64::EPSILON);
         self.log_a = a.ln();
         self.history.push((a, 0));
     }
@@ -195,8 +202,10 @@ impl Sprt {
         self.rejected_models += 1;
         self.rejected_consistent_sum += consistent as f64 / tested as f64;
         let estimate = self.rejected_consistent_sum / self.rejected_models as f64;
-        // Keep δ off zero: a test with δ = 0 would reject on the first inconsistent point.
-        let estimate = estimate.max(1e-4);
+        // Keep δ off zero (a test with δ = 0 would reject on the first
+        // inconsistent point) and below ε/2: the few good models a test
+        // rejects must not drag δ up to ε, where no model would pass any more.
+        let estimate = estimate.max(1e-4).min(0.5 * self.epsilon);
         if (estimate - self.delta).abs() > self.options.redesign_change * self.delta {
             self.delta = estimate;
             self.design();
@@ -233,17 +242,26 @@ mod tests {
 
     #[test]
     fn threshold_solves_its_fixed_point_equation() {
-        let s = Sprt::new(SprtOptions {
+        let options = SprtOptions {
             initial_epsilon: 0.2,
             initial_delta: 0.01,
+            model_cost: 1000.0,
             ..Default::default()
-        });
+        };
+        let s = Sprt::new(options);
         let (e, d) = (0.2f64, 0.01f64);
         let c = (1.0 - d) * ((1.0 - d) / (1.0 - e)).ln() + d * (d / e).ln();
         let a = s.threshold();
-        let rhs = 150.0 * c / 2.0 + 1.0 + a.ln();
+        let rhs = 1000.0 * c / 2.0 + 1.0 + a.ln();
         assert!((a - rhs).abs() < 1e-4 * a, "A = {a}, rhs = {rhs}");
-        assert!(a > 1.0);
+        assert!(a > options.min_threshold);
+        // A cheaper model gives a smaller optimum, held at the floor.
+        let cheap = Sprt::new(SprtOptions {
+            model_cost: 10.0,
+            ..options
+        });
+        // (A is kept as ln A, so it comes back to within rounding.)
+        assert!((cheap.threshold() - options.min_threshold).abs() < 1e-9);
     }
 
     #[test]
@@ -279,6 +297,12 @@ mod tests {
         let (_, d) = s.estimates();
         assert!((d - 0.03).abs() < 1e-12, "δ = {d}");
         assert!(s.tests_designed() > designed);
+        // Rejected models that look good do not push δ past ε/2.
+        for _ in 0..200 {
+            s.rejected(30, 100);
+        }
+        let (e, d) = s.estimates();
+        assert!(d <= 0.5 * e, "δ = {d}, ε = {e}");
     }
 
     #[test]

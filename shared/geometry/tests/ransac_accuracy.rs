@@ -167,6 +167,15 @@ fn lanes_keep_the_accuracy_at_85_percent_outliers() {
 }
 
 #[test]
+fn prosac_keeps_the_accuracy_at_75_and_80_percent_outliers() {
+    let mut o = PoseOptions::default();
+    o.ransac.sampling = Sampling::PROGRESSIVE;
+    for ratio in [0.75, 0.8] {
+        run_with(ratio, &o, true);
+    }
+}
+
+#[test]
 fn prosac_keeps_the_accuracy_and_needs_fewer_samples_at_85_percent_outliers() {
     let mut o = PoseOptions::default();
     o.ransac.sampling = Sampling::PROGRESSIVE;
@@ -230,4 +239,40 @@ fn the_gate_cuts_iterations_at_least_five_fold() {
     // A prior drawn from its own covariance is contradicted rarely (0.1% by
     // design, plus gate losses; measured 59 of 60).
     assert!(gated_fixes >= FRAMES - 2);
+}
+
+/// Regression: SPRT once verified every model from the same first point of
+/// one shuffled order, so an order that opens with 32 outliers (as in the
+/// fourth of these scenes) made it reject every model, good ones included,
+/// and find no pose. Each model now starts at its own place in the order.
+#[test]
+fn sprt_survives_a_verification_order_that_opens_with_outliers() {
+    for ratio in [0.8, 0.85] {
+        let spec = SceneSpec {
+            outlier_ratio: ratio,
+            ..Default::default()
+        };
+        // The scenes of the PoseLib comparison (bench/src/pose_vs_poselib.rs).
+        let mut rng = rng_for(&format!("pose_vs_poselib_500_{ratio}"));
+        let scenes: Vec<Scene> = (0..4).map(|_| generate_scene(&spec, &mut rng)).collect();
+        for (k, scene) in scenes.iter().enumerate() {
+            let quality = match_ratios(scene, &mut rng);
+            for sampling in [Sampling::Uniform, Sampling::PROGRESSIVE] {
+                let mut o = PoseOptions::default();
+                o.ransac.sampling = sampling;
+                o.ransac.seed = k as u64;
+                let fix = estimate_pose_ranked(
+                    &scene.camera,
+                    &scene.pixels,
+                    &scene.points,
+                    Some(&quality),
+                    &o,
+                    None,
+                )
+                .unwrap_or_else(|e| panic!("{ratio} outliers, scene {k}, {sampling:?}: {e}"));
+                // Within the 99.9% Cramér-Rao semi-axis at 85% outliers (11.1 m, run_with).
+                assert!(fix.pose.centre_distance_to(&scene.truth) < 11.1);
+            }
+        }
+    }
 }
