@@ -136,7 +136,7 @@ impl<'a> AbsolutePoseEstimator<'a> {
         shuffle_seed: u64,
     ) -> Self {
         let mut order = subset.to_vec();
-        order.shuffle(&mut StdRng::seed_from_u64(shuffle_seed ^ 0x5eed_0f_0bde));
+        order.shuffle(&mut StdRng::seed_from_u64(shuffle_seed ^ 0x005e_ed0f_0bde));
         let origin = if subset.is_empty() {
             Vector3::zeros()
         } else {
