@@ -1,13 +1,13 @@
 //! `lodestar-ransac`: gates each frame's correspondences with the predicted
-//! pose, runs P3P-RANSAC with adaptive N (SPRT verification, PROSAC sampling
-//! on the matches' ratio-test scores) and least-squares refinement, rejects
+//! pose, runs P3P-RANSAC with adaptive N (uniform sampling; SPRT verification
+//! only on frames with many matches) and least-squares refinement, rejects
 //! a fix that contradicts the prediction, and publishes the pose and the
 //! bearings of a spread of its inliers with their noise (paper sec. 2, 5).
 //! Every frame gets an answer, a failed one with its reason.
 
 use anyhow::Result;
 use lodestar_geometry::{
-    estimate_pose_ranked, fix_bearings, FixNoise, PinholeCamera, PoseError, PoseOptions, Sampling,
+    estimate_pose, fix_bearings, FixNoise, PinholeCamera, PoseError, PoseOptions,
 };
 use lodestar_messages::{BearingMsg, EstimateMsg, Fix, FixStatus, Matches, Stamp};
 use lodestar_stage::prior::{pose_prior, Guide};
@@ -15,6 +15,9 @@ use lodestar_stage::{
     main_of, now_ns, Context, Flow, FrameSequence, Harness, Input, Output, Stage, TickWindow, Topic,
 };
 use nalgebra::{Vector2, Vector3};
+
+/// Fewest correspondences on which RANSAC verifies models with SPRT (see `step`).
+const SPRT_MIN_MATCHES: usize = 200;
 
 struct Ransac {
     camera: PinholeCamera,
@@ -74,15 +77,21 @@ impl Stage for Ransac {
         }
         let pixels: Vec<Vector2<f64>> = m.entries().iter().map(|c| c.pixel.into()).collect();
         let points: Vec<Vector3<f64>> = m.entries().iter().map(|c| c.landmark.into()).collect();
-        // The ratio-test distance ratio of each match: PROSAC samples the best first.
-        let quality: Vec<f64> = m.entries().iter().map(|c| c.score).collect();
         let capture_ns = m.stamp.capture_ns;
         drop(sample);
 
         let config = ctx.config;
         let prior = self.prior.estimate().map(|e| pose_prior(config, e, tick));
         let mut options = PoseOptions::default();
-        options.ransac.sampling = Sampling::PROGRESSIVE;
+        // Uniform sampling: PROSAC on the ratio-test order lost 41-116 of 272
+        // fixes on the default flight (its early samples all come from the
+        // top few matches, whose ranking says little here). SPRT only pays
+        // when there are many points to skip; on the ~60 matches of a frame
+        // it rejected good models and lost 11 fixes, so below
+        // `SPRT_MIN_MATCHES` every model is scored on every point.
+        if pixels.len() < SPRT_MIN_MATCHES {
+            options.ransac.sprt = None;
+        }
         // The same draws in every run with this seed, whichever instance serves the frame.
         options.ransac.seed = config.seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15);
         let mut fix = Fix {
@@ -90,14 +99,7 @@ impl Stage for Ransac {
             matches: pixels.len() as u32,
             ..Default::default()
         };
-        match estimate_pose_ranked(
-            &self.camera,
-            &pixels,
-            &points,
-            Some(&quality),
-            &options,
-            prior.as_ref(),
-        ) {
+        match estimate_pose(&self.camera, &pixels, &points, &options, prior.as_ref()) {
             Ok(pose_fix) => {
                 let a = pose_fix.pose.rotation;
                 let attitude_world = pose_fix.attitude_covariance_world();
