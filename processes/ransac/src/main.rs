@@ -1,5 +1,6 @@
 //! `lodestar-ransac`: gates each frame's correspondences with the predicted
-//! pose, runs P3P-RANSAC with adaptive N and least-squares refinement, rejects
+//! pose, runs P3P-RANSAC with adaptive N (uniform sampling; SPRT verification
+//! only on frames with many matches) and least-squares refinement, rejects
 //! a fix that contradicts the prediction, and publishes the pose and the
 //! bearings of a spread of its inliers with their noise (paper sec. 2, 5).
 //! Every frame gets an answer, a failed one with its reason.
@@ -14,6 +15,9 @@ use lodestar_stage::{
     main_of, now_ns, Context, Flow, FrameSequence, Harness, Input, Output, Stage, TickWindow, Topic,
 };
 use nalgebra::{Vector2, Vector3};
+
+/// Fewest correspondences on which RANSAC verifies models with SPRT (see `step`).
+const SPRT_MIN_MATCHES: usize = 200;
 
 struct Ransac {
     camera: PinholeCamera,
@@ -79,6 +83,15 @@ impl Stage for Ransac {
         let config = ctx.config;
         let prior = self.prior.estimate().map(|e| pose_prior(config, e, tick));
         let mut options = PoseOptions::default();
+        // Uniform sampling: PROSAC on the ratio-test order lost 41-116 of 272
+        // fixes on the default flight (its early samples all come from the
+        // top few matches, whose ranking says little here). SPRT only pays
+        // when there are many points to skip; on the ~60 matches of a frame
+        // it rejected good models and lost 11 fixes, so below
+        // `SPRT_MIN_MATCHES` every model is scored on every point.
+        if pixels.len() < SPRT_MIN_MATCHES {
+            options.ransac.sprt = None;
+        }
         // The same draws in every run with this seed, whichever instance serves the frame.
         options.ransac.seed = config.seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15);
         let mut fix = Fix {
