@@ -2,6 +2,7 @@
 //! table, JSON and PNG plots under `out/bench/`.
 
 pub mod deadline;
+pub mod mavlink;
 pub mod render;
 pub mod stages;
 pub mod transport;
@@ -28,6 +29,8 @@ enum BenchCommand {
     Deadline(deadline::DeadlineArgs),
     /// The on-board camera's render time per frame along the scenario's route.
     Render(render::RenderArgs),
+    /// The MAVLink bridge: the flight with and without it, and its estimate-to-wire latency.
+    Mavlink(mavlink::MavlinkBenchArgs),
     /// The CPU hog of the deadline study (started by it).
     #[command(hide = true)]
     Hog,
@@ -41,6 +44,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         BenchCommand::Stages(a) => stages::run(a),
         BenchCommand::Deadline(a) => deadline::run(a),
         BenchCommand::Render(a) => render::run(a),
+        BenchCommand::Mavlink(a) => mavlink::run(a),
         BenchCommand::Hog => deadline::hog(),
     }
 }

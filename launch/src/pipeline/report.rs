@@ -76,7 +76,8 @@ fn us(h: &Histogram<u64>, q: f64) -> f64 {
     }
 }
 
-fn percentiles(h: &Histogram<u64>) -> Value {
+/// p50, p90, p99, p99.9 and max of a histogram of ns, in µs.
+pub(crate) fn percentiles(h: &Histogram<u64>) -> Value {
     json!({
         "p50_us": us(h, 0.5), "p90_us": us(h, 0.9), "p99_us": us(h, 0.99),
         "p999_us": us(h, 0.999), "max_us": h.max() as f64 / 1e3,
@@ -131,6 +132,11 @@ pub fn build(
                 .unwrap_or(0)));
         }
         stages.insert(name.into(), s);
+    }
+    // The processes beside the stages (docs/design.md), by name.
+    let mut bridges = serde_json::Map::new();
+    if let Some(m) = merged.get("mavlink") {
+        bridges.insert("mavlink".into(), super::mavlink::report(m));
     }
     let e2e = merged.get("control").map(|m| &m.since_capture);
     let source_misses = stages["source"]["deadline_misses"].as_u64().unwrap_or(0);
@@ -210,6 +216,7 @@ pub fn build(
         "frames": frames,
         "duration_s": ticks_flown.saturating_sub(1) as f64 * config.dt,
         "stages": stages,
+        "bridges": bridges,
         "end_to_end": end_to_end,
         "accuracy": trace.accuracy(&config.areas),
         "swaps": event_json("swap"),

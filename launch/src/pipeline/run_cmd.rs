@@ -73,16 +73,22 @@ pub struct RunArgs {
     /// tick rate) and exit without flying: 0 when it passes, 1 when not.
     #[arg(long)]
     pub check: bool,
+    /// Run the MAVLink bridge, sending to ADDR (`udpout:HOST:PORT`,
+    /// `tcpout:HOST:PORT`, `serial:DEVICE:BAUD`); the scenario's `[mavlink]`
+    /// table sets the rest.
+    #[arg(long, value_name = "ADDR")]
+    pub mavlink: Option<String>,
 }
 
 fn parse_at(text: &str) -> Result<(String, u64), String> {
     let (stage, tick) = text
         .split_once('@')
         .ok_or_else(|| format!("'{text}': expected STAGE@TICK"))?;
-    if !STAGES.contains(&stage) {
+    if !STAGES.contains(&stage) && !supervisor::BRIDGES.contains(&stage) {
         return Err(format!(
-            "'{stage}': not a stage (one of {})",
-            STAGES.join(", ")
+            "'{stage}': not a stage (one of {}, {})",
+            STAGES.join(", "),
+            supervisor::BRIDGES.join(", ")
         ));
     }
     let tick = tick
@@ -187,6 +193,7 @@ pub(crate) fn prepare(args: &RunArgs) -> Result<PipelineConfig> {
         );
     }
     config.seed = args.seed;
+    super::mavlink::apply(&mut config, args)?;
     config.out =
         std::path::absolute(&args.out).with_context(|| format!("--out {}", args.out.display()))?;
     if let Some(d) = args.duration {
@@ -302,7 +309,8 @@ pub(crate) fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> 
         handovers: BTreeMap::new(),
         reply: bus.output(Topic::LauncherReply)?,
     };
-    for s in STAGES {
+    let supervised = supervisor::supervised_stages(config);
+    for &s in &supervised {
         ports
             .requests
             .insert(s.into(), bus.output(Topic::Requests(s.into()))?);
@@ -384,7 +392,7 @@ pub(crate) fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> 
     let started = now_ns();
     // How long each stage took to come up: a successor may take as long.
     let mut startup_ns: BTreeMap<String, u64> = BTreeMap::new();
-    for stage in STAGES.iter().rev() {
+    for stage in supervised.iter().rev() {
         let spawned = now_ns();
         let binary = supervisor::default_binary(stage)?;
         let p = supervisor::spawn(
@@ -472,7 +480,7 @@ pub(crate) fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> 
         for req in subs.launcher.drain(&mut metrics) {
             let stage = unpadded(&req.stage);
             let binary = unpadded(&req.binary);
-            if !STAGES.contains(&stage.as_str()) || finished_at.is_some() {
+            if !supervised.contains(&stage.as_str()) || finished_at.is_some() {
                 let mut answer = req;
                 answer.result = 1;
                 let _ = ports.reply.send(answer);
@@ -871,6 +879,7 @@ fn recovery_handover(
             trace.last_fix_tick.unwrap_or(none),
             prior_to_state(trace.last_estimate.as_ref()),
         ),
+        "mavlink" => super::mavlink::recovery_state(trace),
         "pkf" => match trace.last_estimate {
             Some(e) => {
                 let mut s = estimate_to_state(&e);

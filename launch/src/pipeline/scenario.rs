@@ -66,6 +66,9 @@ pub struct ScenarioFile {
     pub map_build: Option<super::bootstrap::MapBuild>,
     /// Replay the recorded flight in this dataset folder (README, "Recorded flights").
     pub replay: Option<PathBuf>,
+    /// The MAVLink bridge (README, "MAVLink"): `address`, `messages`,
+    /// `system_id`, `component_id`, `fix_timeout_s`, `rate_hz`, `queue`.
+    pub mavlink: Option<lodestar_stage::MavlinkConfig>,
 }
 
 impl ScenarioFile {
@@ -121,6 +124,7 @@ pub fn default_config() -> PipelineConfig {
         out: "out/run".into(),
         replay: None,
         record: None,
+        mavlink: None,
     }
 }
 
@@ -164,6 +168,8 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
     );
     c.validate()
         .with_context(|| format!("scenario {}", path.display()))?;
+    // Checked by the caller once `--mavlink ADDR` has filled in the address.
+    c.mavlink = f.mavlink;
     let reference = c
         .reference()
         .with_context(|| format!("scenario {}", path.display()))?;

@@ -11,6 +11,20 @@ use anyhow::{Context, Result};
 /// The five stages, in pipeline order.
 pub const STAGES: [&str; 5] = ["source", "features", "ransac", "pkf", "control"];
 
+/// Processes a run may add beside the five stages (docs/design.md: never
+/// waited on, but supervised, swapped and restarted like the stages).
+pub const BRIDGES: [&str; 1] = ["mavlink"];
+
+/// The processes a run supervises: the five stages, then the bridges its
+/// config enables.
+pub fn supervised_stages(config: &lodestar_stage::PipelineConfig) -> Vec<&'static str> {
+    let mut out = STAGES.to_vec();
+    if config.mavlink.is_some() {
+        out.push("mavlink");
+    }
+    out
+}
+
 /// One running stage process.
 pub struct StageProcess {
     /// Instance number.

@@ -173,6 +173,113 @@ pub struct PipelineConfig {
     /// `lodestar record`: the source also writes the flight into this dataset folder.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub record: Option<PathBuf>,
+    /// The MAVLink bridge to an autopilot (scenario table `[mavlink]`, or
+    /// `lodestar run --mavlink ADDR`); none: no bridge runs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mavlink: Option<MavlinkConfig>,
+}
+
+/// What the MAVLink bridge (`lodestar-mavlink`) sends, and where.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MavlinkConfig {
+    /// Where to send, in the mavlink crate's connection format:
+    /// `udpout:HOST:PORT`, `tcpout:HOST:PORT`, `serial:DEVICE:BAUD`.
+    pub address: String,
+    /// The messages beside HEARTBEAT: `gps_input` (ArduPilot, GPS_TYPE 14)
+    /// and/or `odometry` (PX4 external vision).
+    pub messages: Vec<String>,
+    /// This component's MAVLink system id (the autopilot's, usually 1).
+    pub system_id: u8,
+    /// This component's MAVLink component id (197: MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY).
+    pub component_id: u8,
+    /// GPS_INPUT reports a 3D fix only while the filter's newest fix is at
+    /// most this old (flight time), s.
+    pub fix_timeout_s: f64,
+    /// GPS_INPUT and ODOMETRY per second of flight (every estimate when it
+    /// equals the tick rate; otherwise every `round(1 / (dt * rate_hz))`-th tick).
+    pub rate_hz: f64,
+    /// Messages the sender may hold while the link is slow or down; the
+    /// oldest is dropped (and counted) beyond it.
+    pub queue: usize,
+}
+
+impl Default for MavlinkConfig {
+    fn default() -> Self {
+        Self {
+            address: String::new(),
+            messages: vec!["gps_input".into(), "odometry".into()],
+            system_id: 1,
+            component_id: 197,
+            fix_timeout_s: 3.0,
+            rate_hz: 10.0,
+            queue: 64,
+        }
+    }
+}
+
+/// The message names `[mavlink] messages` accepts.
+pub const MAVLINK_MESSAGES: [&str; 2] = ["gps_input", "odometry"];
+
+impl MavlinkConfig {
+    /// Checks every field; errors name it as the scenario file spells it
+    /// (`mavlink.rate_hz`), given the tick `dt`.
+    pub fn validate(&self, dt: f64) -> Result<()> {
+        let scheme = self.address.split(':').next().unwrap_or("");
+        let parts = self.address.split(':').count();
+        if !matches!(
+            scheme,
+            "udpout" | "udpin" | "udpbcast" | "tcpout" | "tcpin" | "serial"
+        ) || parts != 3
+        {
+            bail!(
+                "mavlink.address '{}': expected udpout:HOST:PORT, tcpout:HOST:PORT or serial:DEVICE:BAUD",
+                self.address
+            );
+        }
+        let last = self.address.rsplit(':').next().unwrap_or("");
+        if last.parse::<u32>().is_err() {
+            bail!(
+                "mavlink.address '{}': '{last}' is not a port number or baud rate",
+                self.address
+            );
+        }
+        if self.messages.is_empty() {
+            bail!("mavlink.messages: name at least one of {MAVLINK_MESSAGES:?}");
+        }
+        for (i, m) in self.messages.iter().enumerate() {
+            if !MAVLINK_MESSAGES.contains(&m.as_str()) {
+                bail!("mavlink.messages[{i}] '{m}': expected one of {MAVLINK_MESSAGES:?}");
+            }
+        }
+        if self.system_id == 0 {
+            bail!("mavlink.system_id = 0: must be within 1..=255 (0 is the broadcast id)");
+        }
+        if self.component_id == 0 {
+            bail!("mavlink.component_id = 0: must be within 1..=255 (0 is MAV_COMP_ID_ALL)");
+        }
+        positive("mavlink.fix_timeout_s", self.fix_timeout_s, 3600.0, "s")?;
+        positive(
+            "mavlink.rate_hz",
+            self.rate_hz,
+            1.0 / dt + 1e-9,
+            "Hz (the tick rate)",
+        )?;
+        if !(1..=4096).contains(&self.queue) {
+            bail!("mavlink.queue = {}: must be within 1..=4096", self.queue);
+        }
+        Ok(())
+    }
+
+    /// Whether `name` (`gps_input`, `odometry`) is to be sent.
+    pub fn sends(&self, name: &str) -> bool {
+        self.messages.iter().any(|m| m == name)
+    }
+
+    /// GPS_INPUT and ODOMETRY go out for every this-many-th tick.
+    pub fn every_ticks(&self, dt: f64) -> u64 {
+        ((1.0 / (dt * self.rate_hz)).round() as u64).max(1)
+    }
 }
 
 /// The default `min_height_agl`, m: a fixed-wing UAV's usual floor over
@@ -313,6 +420,9 @@ impl PipelineConfig {
                 "render_threads = {}: must be within 1..={MAX_RENDER_THREADS}",
                 self.render_threads
             );
+        }
+        if let Some(m) = &self.mavlink {
+            m.validate(self.dt)?;
         }
         Ok(())
     }

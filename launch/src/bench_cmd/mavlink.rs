@@ -1,0 +1,131 @@
+//! `lodestar bench mavlink`: the MAVLink bridge's cost and speed. The same
+//! realtime flight twice on the given cores, without the bridge and with it
+//! sending GPS_INPUT and ODOMETRY to a UDP sink on loopback (this process
+//! reads and counts the datagrams). Per case: deadline misses, end-to-end
+//! p50/p99/max; for the bridge: messages sent, link errors, drops and the
+//! estimate-publish-to-wire latency p50/p99/max of each message. Writes
+//! `mavlink.json` beside the table.
+
+use std::net::UdpSocket;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use serde_json::{json, Value};
+
+use super::stages::run_pipeline;
+
+/// `lodestar bench mavlink`
+#[derive(Args, Clone, Debug)]
+pub struct MavlinkBenchArgs {
+    /// Seconds of flight per case.
+    #[arg(long, default_value_t = 40.0)]
+    pub seconds: f64,
+    /// CPUs to pin the pipeline to.
+    #[arg(long, value_delimiter = ',', default_value = "0,1")]
+    pub cores: Vec<usize>,
+    /// Output folder.
+    #[arg(long, default_value = "out/bench")]
+    pub out: PathBuf,
+}
+
+/// Runs the benchmark.
+pub fn run(args: &MavlinkBenchArgs) -> Result<()> {
+    let sink = UdpSocket::bind("127.0.0.1:0").context("binding the UDP sink")?;
+    let port = sink.local_addr()?.port();
+    let received = Arc::new(AtomicU64::new(0));
+    let counter = received.clone();
+    // Blocking reads on its own thread: the sink sleeps between datagrams.
+    std::thread::spawn(move || {
+        let mut buf = [0u8; 2048];
+        while sink.recv(&mut buf).is_ok() {
+            counter.fetch_add(1, Ordering::Relaxed);
+        }
+    });
+    let cores = args
+        .cores
+        .iter()
+        .map(|c| c.to_string())
+        .collect::<Vec<_>>()
+        .join(",");
+    let mut cases = serde_json::Map::new();
+    for (name, bridge) in [("without", false), ("with", true)] {
+        let mut flags: Vec<String> = vec![
+            "--mode".into(),
+            "realtime".into(),
+            "--duration".into(),
+            args.seconds.to_string(),
+            "--cores".into(),
+            cores.clone(),
+            "--run".into(),
+            format!("bench-mavlink-{name}-{}", std::process::id()),
+        ];
+        if bridge {
+            flags.extend(["--mavlink".into(), format!("udpout:127.0.0.1:{port}")]);
+        }
+        let report = run_pipeline(&flags, &args.out.join(format!("mavlink-{name}")))?;
+        cases.insert(name.into(), report);
+    }
+    let e2e = |r: &Value, k: &str| r["end_to_end"][k].as_f64().unwrap_or(f64::NAN);
+    println!(
+        "{:<8} {:>7} {:>9} {:>9} {:>9}",
+        "bridge", "misses", "e2e p50", "e2e p99", "e2e max"
+    );
+    for (name, r) in &cases {
+        println!(
+            "{:<8} {:>7} {:>7.2}ms {:>7.2}ms {:>7.2}ms",
+            name,
+            r["end_to_end"]["deadline_misses"],
+            e2e(r, "p50_us") / 1e3,
+            e2e(r, "p99_us") / 1e3,
+            e2e(r, "max_us") / 1e3
+        );
+    }
+    let b = &cases["with"]["bridges"]["mavlink"];
+    println!(
+        "\n{:<10} {:>6} {:>10} {:>10} {:>10}",
+        "message", "sent", "wire p50", "wire p99", "wire max"
+    );
+    for kind in ["gps_input", "odometry"] {
+        let l = &b["send_latency"][kind];
+        let f = |k: &str| l[k].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "{:<10} {:>6} {:>8.3}ms {:>8.3}ms {:>8.3}ms",
+            kind,
+            b["sent"][kind],
+            f("p50_us") / 1e3,
+            f("p99_us") / 1e3,
+            f("max_us") / 1e3
+        );
+    }
+    let p99_without = e2e(&cases["without"], "p99_us");
+    let p99_with = e2e(&cases["with"], "p99_us");
+    let summary = json!({
+        "seconds": args.seconds,
+        "cores": args.cores,
+        "deadline_misses": {
+            "without": cases["without"]["end_to_end"]["deadline_misses"],
+            "with": cases["with"]["end_to_end"]["deadline_misses"],
+        },
+        "e2e_p99_us": {"without": p99_without, "with": p99_with},
+        "e2e_p99_ratio": p99_with / p99_without,
+        "bridge": {
+            "sent": b["sent"], "link_errors": b["link_errors"], "dropped": b["dropped"],
+            "send_latency": b["send_latency"],
+            "datagrams_received": received.load(Ordering::Relaxed),
+        },
+    });
+    println!(
+        "\ne2e p99 with the bridge / without: {:.3}; datagrams received: {}",
+        p99_with / p99_without,
+        received.load(Ordering::Relaxed)
+    );
+    std::fs::create_dir_all(&args.out)?;
+    let path = args.out.join("mavlink.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&summary)?)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    println!("wrote {}", path.display());
+    Ok(())
+}

@@ -1,0 +1,424 @@
+//! A MAVLink link that never blocks its caller.
+//!
+//! [`Link::send`] puts a message on a bounded queue and returns; when the
+//! queue is full the oldest message is dropped (and counted), because a
+//! navigation source's newest estimate is the one that matters. A thread of
+//! the link's own takes messages off the queue (sleeping on it: no polling)
+//! and writes them to the connection. A connection that cannot be opened or
+//! a write that fails (a TCP peer gone, a UDP port refused) is counted as a
+//! link error; the connection is dropped and reopened no sooner than an
+//! exponential back-off (100 ms doubling to 2 s) allows, and the messages
+//! that come while the link is down are dropped and counted, not queued,
+//! so that the autopilot never gets a burst of stale positions.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
+use hdrhistogram::Histogram;
+use mavlink::{MavConnection, MavHeader};
+
+use crate::dialect::MavMessage;
+
+/// First wait before reconnecting after a failure.
+const BACKOFF_MIN: Duration = Duration::from_millis(100);
+/// Longest wait before reconnecting.
+const BACKOFF_MAX: Duration = Duration::from_secs(2);
+/// Highest latency the histograms hold, ns (a minute).
+const MAX_NS: u64 = 60_000_000_000;
+
+/// Which message it is (counted apart).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    /// HEARTBEAT.
+    Heartbeat = 0,
+    /// GPS_INPUT.
+    GpsInput = 1,
+    /// ODOMETRY.
+    Odometry = 2,
+}
+
+impl Kind {
+    /// All kinds, in index order.
+    pub const ALL: [Kind; 3] = [Kind::Heartbeat, Kind::GpsInput, Kind::Odometry];
+
+    /// The name in the report.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kind::Heartbeat => "heartbeat",
+            Kind::GpsInput => "gps_input",
+            Kind::Odometry => "odometry",
+        }
+    }
+}
+
+/// One message to send.
+pub struct Outgoing {
+    /// What it is.
+    pub kind: Kind,
+    /// The message.
+    pub message: MavMessage,
+    /// When the estimate it carries was published, monotonic ns (0: none,
+    /// a heartbeat); its latency to the wire is recorded from there.
+    pub publish_ns: u64,
+}
+
+/// What the link did.
+#[derive(Clone)]
+pub struct LinkStats {
+    /// Messages written, by [`Kind`] index.
+    pub sent: [u64; 3],
+    /// Failed connects and writes.
+    pub link_errors: u64,
+    /// Connections opened (the first and every reconnect).
+    pub connects: u64,
+    /// Messages dropped: the queue full, or the link down.
+    pub dropped: u64,
+    /// The last link error, for the log and the report.
+    pub last_error: String,
+    /// From the estimate's publication to the message written to the
+    /// connection, ns, by [`Kind`] index (heartbeats carry none).
+    pub latency_ns: [Histogram<u64>; 3],
+}
+
+impl LinkStats {
+    fn new() -> Self {
+        let h = || Histogram::new_with_bounds(1, MAX_NS, 3).expect("valid histogram bounds");
+        Self {
+            sent: [0; 3],
+            link_errors: 0,
+            connects: 0,
+            dropped: 0,
+            last_error: String::new(),
+            latency_ns: [h(), h(), h()],
+        }
+    }
+}
+
+/// The sending side of a MAVLink connection (see the module doc).
+pub struct Link {
+    queue: Sender<Outgoing>,
+    /// The queue's other end, to drop the oldest message when it is full.
+    oldest: Receiver<Outgoing>,
+    stats: Arc<Mutex<LinkStats>>,
+    dropped: Arc<AtomicU64>,
+}
+
+impl Link {
+    /// A link to `address` (the mavlink crate's format: `udpout:HOST:PORT`,
+    /// `tcpout:HOST:PORT`, `serial:DEVICE:BAUD`) sending as
+    /// `system_id`/`component_id`, holding at most `queue` messages. The
+    /// connection is opened by the link's thread (a failure is a link error,
+    /// retried), so this never waits on the network.
+    pub fn open(address: &str, system_id: u8, component_id: u8, queue: usize) -> Link {
+        let (tx, rx) = bounded::<Outgoing>(queue.max(1));
+        let stats = Arc::new(Mutex::new(LinkStats::new()));
+        let dropped = Arc::new(AtomicU64::new(0));
+        let header = MavHeader {
+            system_id: system_id.into(),
+            component_id,
+            sequence: 0,
+        };
+        let thread = LinkThread {
+            address: address.to_string(),
+            header,
+            rx: rx.clone(),
+            stats: stats.clone(),
+            dropped: dropped.clone(),
+        };
+        std::thread::Builder::new()
+            .name("mavlink-send".into())
+            .spawn(move || thread.run())
+            .expect("a thread for the MAVLink link");
+        Link {
+            queue: tx,
+            oldest: rx,
+            stats,
+            dropped,
+        }
+    }
+
+    /// Queues `message` without waiting; drops the oldest queued message
+    /// (counted) when the queue is full.
+    pub fn send(&self, message: Outgoing) {
+        match self.queue.try_send(message) {
+            Ok(()) => {}
+            Err(TrySendError::Full(message)) => {
+                if self.oldest.try_recv().is_ok() {
+                    self.dropped.fetch_add(1, Ordering::Relaxed);
+                }
+                if self.queue.try_send(message).is_err() {
+                    self.dropped.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+            Err(TrySendError::Disconnected(_)) => {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// A copy of the figures so far.
+    pub fn stats(&self) -> LinkStats {
+        let mut s = self
+            .stats
+            .lock()
+            .map(|s| s.clone())
+            .unwrap_or_else(|e| e.into_inner().clone());
+        s.dropped += self.dropped.load(Ordering::Relaxed);
+        s
+    }
+
+    /// The figures as the report's JSON: messages sent by kind, link errors,
+    /// connects, drops, and the publish-to-wire latency (p50, p99, max, µs,
+    /// and the histogram itself, hdrhistogram V2 as hex) by kind.
+    pub fn stats_json(&self) -> serde_json::Value {
+        let s = self.stats();
+        let mut sent = serde_json::Map::new();
+        let mut latency = serde_json::Map::new();
+        for k in Kind::ALL {
+            sent.insert(k.name().into(), s.sent[k as usize].into());
+            if k != Kind::Heartbeat {
+                latency.insert(k.name().into(), histogram_json(&s.latency_ns[k as usize]));
+            }
+        }
+        serde_json::json!({
+            "sent": sent,
+            "link_errors": s.link_errors,
+            "connects": s.connects,
+            "dropped": s.dropped,
+            "last_error": s.last_error,
+            "send_latency": latency,
+        })
+    }
+}
+
+/// `{count, p50_us, p99_us, max_us, histogram}` of a latency histogram in ns.
+pub fn histogram_json(h: &Histogram<u64>) -> serde_json::Value {
+    let us = |q: f64| {
+        if h.is_empty() {
+            0.0
+        } else {
+            h.value_at_quantile(q) as f64 / 1e3
+        }
+    };
+    serde_json::json!({
+        "count": h.len(),
+        "p50_us": us(0.5), "p99_us": us(0.99), "max_us": h.max() as f64 / 1e3,
+        "histogram": encode_hex(h),
+    })
+}
+
+/// A histogram as hdrhistogram V2 bytes in hex (what the stage records use).
+pub fn encode_hex(h: &Histogram<u64>) -> String {
+    use hdrhistogram::serialization::{Serializer, V2Serializer};
+    let mut bytes = Vec::new();
+    V2Serializer::new()
+        .serialize(h, &mut bytes)
+        .expect("serialising into memory cannot fail");
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Reads a histogram written by [`encode_hex`].
+pub fn decode_hex(hex: &str) -> Option<Histogram<u64>> {
+    use hdrhistogram::serialization::Deserializer;
+    if !hex.len().is_multiple_of(2) {
+        return None;
+    }
+    let bytes: Vec<u8> = (0..hex.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(hex.get(i..i + 2)?, 16).ok())
+        .collect::<Option<_>>()?;
+    Deserializer::new().deserialize(&mut bytes.as_slice()).ok()
+}
+
+/// The link's thread.
+struct LinkThread {
+    address: String,
+    header: MavHeader,
+    rx: Receiver<Outgoing>,
+    stats: Arc<Mutex<LinkStats>>,
+    dropped: Arc<AtomicU64>,
+}
+
+type Connection = mavlink::Connection<MavMessage>;
+
+impl LinkThread {
+    fn run(self) {
+        let mut connection: Option<Connection> = None;
+        let mut backoff = BACKOFF_MIN;
+        let mut retry_at = Instant::now();
+        // Ends when the link is dropped (the queue's senders gone).
+        while let Ok(out) = self.rx.recv() {
+            if connection.is_none() {
+                if Instant::now() < retry_at {
+                    self.dropped.fetch_add(1, Ordering::Relaxed);
+                    continue;
+                }
+                match mavlink::connect::<MavMessage>(&self.address) {
+                    Ok(c) => {
+                        self.update(|s| s.connects += 1);
+                        connection = Some(c);
+                    }
+                    Err(e) => {
+                        self.fail(format!("cannot connect to {}: {e}", self.address));
+                        retry_at = Instant::now() + backoff;
+                        backoff = (backoff * 2).min(BACKOFF_MAX);
+                        self.dropped.fetch_add(1, Ordering::Relaxed);
+                        continue;
+                    }
+                }
+            }
+            let c = connection.as_ref().expect("connected above");
+            match c.send(&self.header, &out.message) {
+                Ok(_) => {
+                    let wire_ns = now_ns();
+                    backoff = BACKOFF_MIN;
+                    self.update(|s| {
+                        s.sent[out.kind as usize] += 1;
+                        if out.publish_ns > 0 {
+                            let ns = wire_ns.saturating_sub(out.publish_ns).clamp(1, MAX_NS);
+                            let _ = s.latency_ns[out.kind as usize].record(ns);
+                        }
+                    });
+                }
+                Err(e) => {
+                    self.fail(format!("cannot send to {}: {e}", self.address));
+                    connection = None;
+                    retry_at = Instant::now() + backoff;
+                    backoff = (backoff * 2).min(BACKOFF_MAX);
+                    self.dropped.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+    }
+
+    fn update(&self, f: impl FnOnce(&mut LinkStats)) {
+        let mut s = self.stats.lock().unwrap_or_else(|e| e.into_inner());
+        f(&mut s);
+    }
+
+    fn fail(&self, what: String) {
+        let first = {
+            let mut s = self.stats.lock().unwrap_or_else(|e| e.into_inner());
+            s.link_errors += 1;
+            let first = s.last_error != what;
+            s.last_error = what.clone();
+            first
+        };
+        if first {
+            eprintln!("lodestar-mavlink: {what} (counted, retrying)");
+        }
+    }
+}
+
+/// Monotonic time, ns (the pipeline's clock).
+fn now_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::encode::heartbeat;
+    use std::net::{TcpListener, UdpSocket};
+
+    fn hb() -> Outgoing {
+        Outgoing {
+            kind: Kind::Heartbeat,
+            message: MavMessage::HEARTBEAT(heartbeat()),
+            publish_ns: 0,
+        }
+    }
+
+    fn wait_for(link: &Link, f: impl Fn(&LinkStats) -> bool) -> LinkStats {
+        // Bounded: 5 s of 10 ms sleeps, the test's own patience.
+        for _ in 0..500 {
+            let s = link.stats();
+            if f(&s) {
+                return s;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        link.stats()
+    }
+
+    #[test]
+    fn udp_messages_arrive_with_our_ids() {
+        let peer = UdpSocket::bind("127.0.0.1:0").unwrap();
+        peer.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let port = peer.local_addr().unwrap().port();
+        let link = Link::open(&format!("udpout:127.0.0.1:{port}"), 42, 197, 8);
+        link.send(hb());
+        let mut buf = [0u8; 300];
+        let n = peer.recv(&mut buf).unwrap();
+        let mut reader = mavlink::MavlinkReader::new(&buf[..n]);
+        let (header, msg) = reader.read_any_message::<MavMessage>().unwrap();
+        assert_eq!((header.system_id, header.component_id), (42, 197));
+        assert!(matches!(msg, MavMessage::HEARTBEAT(_)));
+        assert_eq!(wait_for(&link, |s| s.sent[0] == 1).sent[0], 1);
+    }
+
+    #[test]
+    fn a_refused_tcp_link_is_counted_and_retried_without_blocking() {
+        // A port nobody listens on: bind, read the port, close.
+        let port = {
+            let l = TcpListener::bind("127.0.0.1:0").unwrap();
+            l.local_addr().unwrap().port()
+        };
+        let link = Link::open(&format!("tcpout:127.0.0.1:{port}"), 1, 197, 4);
+        let start = Instant::now();
+        for _ in 0..100 {
+            link.send(hb());
+        }
+        // Queuing a hundred messages on a dead link takes no time at all.
+        assert!(start.elapsed() < Duration::from_millis(500));
+        let s = wait_for(&link, |s| s.link_errors >= 1 && s.dropped >= 99);
+        assert!(s.link_errors >= 1, "no link error counted");
+        assert_eq!(s.sent, [0, 0, 0]);
+        assert!(s.dropped >= 99, "dropped {}", s.dropped);
+        // A peer that comes up later gets the messages after the back-off.
+        let listener = TcpListener::bind(("127.0.0.1", port)).unwrap();
+        let accept = std::thread::spawn(move || listener.accept().map(|(s, _)| s));
+        for _ in 0..50 {
+            link.send(hb());
+            std::thread::sleep(Duration::from_millis(50));
+            if link.stats().sent[0] > 0 {
+                break;
+            }
+        }
+        assert!(
+            link.stats().sent[0] > 0,
+            "never reconnected: {}",
+            link.stats().last_error
+        );
+        assert!(accept.join().unwrap().is_ok());
+    }
+
+    #[test]
+    fn a_full_queue_drops_its_oldest() {
+        // A link whose thread is stuck: an unbounded TCP connect is not
+        // needed, the queue is filled faster than any thread drains it.
+        let (tx, rx) = bounded::<Outgoing>(2);
+        let link = Link {
+            queue: tx,
+            oldest: rx.clone(),
+            stats: Arc::new(Mutex::new(LinkStats::new())),
+            dropped: Arc::new(AtomicU64::new(0)),
+        };
+        for i in 1..=5 {
+            let mut m = hb();
+            m.publish_ns = i;
+            link.send(m);
+        }
+        assert_eq!(link.stats().dropped, 3);
+        let left: Vec<u64> = rx.try_iter().map(|m| m.publish_ns).collect();
+        assert_eq!(left, vec![4, 5], "the newest two stay");
+    }
+}
