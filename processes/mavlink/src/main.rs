@@ -39,12 +39,7 @@ impl Bridge {
             .mavlink
             .clone()
             .context("pipeline config has no [mavlink] section")?;
-        let world = lodestar_world::World::load(&config.world)
-            .with_context(|| format!("world {}", config.world.display()))?;
-        let geo = world
-            .geo_frame()
-            .with_context(|| format!("the CRS of world {}", config.world.display()))?;
-        drop(world);
+        let geo = geo_frame(&config.world)?;
         h.wake_on(&Topic::Estimates)?;
         h.wake_on(&Topic::Fixes)?;
         let bus = h.bus();
@@ -176,6 +171,24 @@ impl Stage for Bridge {
     fn extra(&self) -> serde_json::Value {
         self.link.stats_json()
     }
+}
+
+/// The world's CRS frame from its `world.json` alone (its rasters are not
+/// needed); an old manifest without `crs` takes the rasters' on a full load.
+fn geo_frame(dir: &std::path::Path) -> Result<lodestar_world::geo::GeoFrame> {
+    let path = dir.join("world.json");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let manifest: lodestar_world::WorldManifest = serde_json::from_str(&text)
+        .with_context(|| format!("{} is malformed", path.display()))?;
+    let frame = if manifest.crs.is_empty() {
+        lodestar_world::World::load(dir)
+            .with_context(|| format!("world {}", dir.display()))?
+            .geo_frame()
+    } else {
+        lodestar_world::geo::GeoFrame::new(&manifest.crs, manifest.local_origin)
+    };
+    frame.with_context(|| format!("the CRS of {}", path.display()))
 }
 
 fn main() {
