@@ -156,7 +156,9 @@ fn pymavlink_receives_heartbeat_gps_input_and_odometry_on_the_estimates() {
         &out,
         &run_name("mavlink-peer"),
         FLIGHT_S,
-        &["--mavlink", &address],
+        // Paced: the flight keeps the tick's wall-clock rate, so the
+        // heartbeat's 1 Hz and the 5 Hz of the others meet the same clock.
+        &["--mavlink", &address, "--paced"],
     )
     .output()
     .unwrap();

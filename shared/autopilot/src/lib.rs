@@ -31,4 +31,4 @@ pub use link::{Kind, Link, LinkStats, Outgoing};
 /// The mavlink crate itself (its parser reads a recorded stream back).
 pub use mavlink;
 /// The MAVLink dialect lodestar speaks (ardupilotmega, which includes common).
-pub use mavlink::ardupilotmega as dialect;
+pub use mavlink::dialects::ardupilotmega as dialect;
