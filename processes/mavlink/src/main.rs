@@ -177,10 +177,10 @@ impl Stage for Bridge {
 /// needed); an old manifest without `crs` takes the rasters' on a full load.
 fn geo_frame(dir: &std::path::Path) -> Result<lodestar_world::geo::GeoFrame> {
     let path = dir.join("world.json");
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
-    let manifest: lodestar_world::WorldManifest = serde_json::from_str(&text)
-        .with_context(|| format!("{} is malformed", path.display()))?;
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let manifest: lodestar_world::WorldManifest =
+        serde_json::from_str(&text).with_context(|| format!("{} is malformed", path.display()))?;
     let frame = if manifest.crs.is_empty() {
         lodestar_world::World::load(dir)
             .with_context(|| format!("world {}", dir.display()))?

@@ -71,13 +71,11 @@ pub fn ned_block(p: &[[f64; 6]; 6], offset: usize) -> [[f64; 3]; 3] {
 /// ODOMETRY's `pose_covariance` and `velocity_covariance` hold.
 pub fn upper_triangle(block: &[[f64; 3]; 3]) -> [f32; 21] {
     let mut out = [f32::NAN; 21];
-    let mut k = 0;
-    for r in 0..6 {
-        for c in r..6 {
-            if r < 3 && c < 3 {
-                out[k] = block[r][c] as f32;
-            }
-            k += 1;
+    for (r, row) in block.iter().enumerate() {
+        // Row r of the triangle starts after 6 + 5 + ... + (7 - r) entries.
+        let start = 6 * r - r * r.saturating_sub(1) / 2;
+        for (c, v) in row.iter().enumerate().skip(r) {
+            out[start + c - r] = *v as f32;
         }
     }
     out
@@ -214,9 +212,9 @@ mod tests {
         e.stamp.tick = 7;
         e.x = [100.0, 200.0, 300.0, 25.0, -3.0, 1.5];
         // A full covariance: distinct entries so a wrong index shows.
-        for i in 0..6 {
-            for j in 0..6 {
-                e.p[i][j] = if i == j {
+        for (i, row) in e.p.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = if i == j {
                     (i + 1) as f64 * 4.0
                 } else {
                     0.1 * (i + j) as f64
