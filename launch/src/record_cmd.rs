@@ -72,6 +72,7 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         stall_timeout: 10.0,
         build_missing: true,
         check: false,
+        mavlink: None,
     };
     let mut config = prepare(&run_args)?;
     if config.replay.is_some() {
