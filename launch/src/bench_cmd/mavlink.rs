@@ -1,8 +1,9 @@
 //! `lodestar bench mavlink`: the MAVLink bridge's cost and speed. The same
-//! realtime flight twice on the given cores, without the bridge and with it
-//! sending GPS_INPUT and ODOMETRY to a UDP sink on loopback (this process
-//! reads and counts the datagrams). Per case: deadline misses, end-to-end
-//! p50/p99/max; for the bridge: messages sent, link errors, drops and the
+//! realtime flight three times on the given cores: without the bridge, with
+//! it sending GPS_INPUT and ODOMETRY to a UDP sink on loopback (this process
+//! reads and counts the datagrams), and with it sending to a loopback port
+//! nobody listens on. Per case: deadline misses, end-to-end p50/p99/max; for
+//! the bridge: messages sent, link errors, drops and the
 //! estimate-publish-to-wire latency p50/p99/max of each message. Writes
 //! `mavlink.json` beside the table.
 
@@ -26,15 +27,29 @@ pub struct MavlinkBenchArgs {
     /// CPUs to pin the pipeline to.
     #[arg(long, value_delimiter = ',', default_value = "0,1")]
     pub cores: Vec<usize>,
+    /// Scenario TOML (the built-in default scenario without it).
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
     /// Output folder.
     #[arg(long, default_value = "out/bench")]
     pub out: PathBuf,
+}
+
+/// The cases: name, and the UDP port the bridge sends to (none: no bridge).
+fn cases(heard: u16, unheard: u16) -> [(&'static str, Option<u16>); 3] {
+    [
+        ("without", None),
+        ("heard", Some(heard)),
+        ("unheard", Some(unheard)),
+    ]
 }
 
 /// Runs the benchmark.
 pub fn run(args: &MavlinkBenchArgs) -> Result<()> {
     let sink = UdpSocket::bind("127.0.0.1:0").context("binding the UDP sink")?;
     let port = sink.local_addr()?.port();
+    // A port bound and let go: nobody listens there.
+    let unheard = UdpSocket::bind("127.0.0.1:0")?.local_addr()?.port();
     let received = Arc::new(AtomicU64::new(0));
     let counter = received.clone();
     // Blocking reads on its own thread: the sink sleeps between datagrams.
@@ -50,8 +65,8 @@ pub fn run(args: &MavlinkBenchArgs) -> Result<()> {
         .map(|c| c.to_string())
         .collect::<Vec<_>>()
         .join(",");
-    let mut cases = serde_json::Map::new();
-    for (name, bridge) in [("without", false), ("with", true)] {
+    let mut reports = serde_json::Map::new();
+    for (name, bridge) in cases(port, unheard) {
         let mut flags: Vec<String> = vec![
             "--mode".into(),
             "realtime".into(),
@@ -62,66 +77,78 @@ pub fn run(args: &MavlinkBenchArgs) -> Result<()> {
             "--run".into(),
             format!("bench-mavlink-{name}-{}", std::process::id()),
         ];
-        if bridge {
+        if let Some(scenario) = &args.scenario {
+            flags.extend(["--scenario".into(), scenario.display().to_string()]);
+        }
+        if let Some(port) = bridge {
             flags.extend(["--mavlink".into(), format!("udpout:127.0.0.1:{port}")]);
         }
         let report = run_pipeline(&flags, &args.out.join(format!("mavlink-{name}")))?;
-        cases.insert(name.into(), report);
+        reports.insert(name.into(), report);
     }
     let e2e = |r: &Value, k: &str| r["end_to_end"][k].as_f64().unwrap_or(f64::NAN);
+    let p99_without = e2e(&reports["without"], "p99_us");
     println!(
-        "{:<8} {:>7} {:>9} {:>9} {:>9}",
-        "bridge", "misses", "e2e p50", "e2e p99", "e2e max"
+        "{:<8} {:>7} {:>9} {:>9} {:>9} {:>10}",
+        "bridge", "misses", "e2e p50", "e2e p99", "e2e max", "p99 ratio"
     );
-    for (name, r) in &cases {
+    for (name, _) in cases(port, unheard) {
+        let r = &reports[name];
         println!(
-            "{:<8} {:>7} {:>7.2}ms {:>7.2}ms {:>7.2}ms",
+            "{:<8} {:>7} {:>7.2}ms {:>7.2}ms {:>7.2}ms {:>10.3}",
             name,
             r["end_to_end"]["deadline_misses"],
             e2e(r, "p50_us") / 1e3,
             e2e(r, "p99_us") / 1e3,
-            e2e(r, "max_us") / 1e3
+            e2e(r, "max_us") / 1e3,
+            e2e(r, "p99_us") / p99_without
         );
     }
-    let b = &cases["with"]["bridges"]["mavlink"];
     println!(
-        "\n{:<10} {:>6} {:>10} {:>10} {:>10}",
-        "message", "sent", "wire p50", "wire p99", "wire max"
+        "\n{:<8} {:<10} {:>6} {:>8} {:>7} {:>10} {:>10} {:>10}",
+        "bridge", "message", "sent", "dropped", "errors", "wire p50", "wire p99", "wire max"
     );
-    for kind in ["gps_input", "odometry"] {
-        let l = &b["send_latency"][kind];
-        let f = |k: &str| l[k].as_f64().unwrap_or(f64::NAN);
-        println!(
-            "{:<10} {:>6} {:>8.3}ms {:>8.3}ms {:>8.3}ms",
-            kind,
-            b["sent"][kind],
-            f("p50_us") / 1e3,
-            f("p99_us") / 1e3,
-            f("max_us") / 1e3
-        );
+    let mut summary = serde_json::Map::new();
+    for (name, bridge) in cases(port, unheard) {
+        let r = &reports[name];
+        let mut case = json!({
+            "deadline_misses": r["end_to_end"]["deadline_misses"],
+            "e2e_p50_us": e2e(r, "p50_us"),
+            "e2e_p99_us": e2e(r, "p99_us"),
+            "e2e_p99_ratio": e2e(r, "p99_us") / p99_without,
+        });
+        if bridge.is_some() {
+            let b = &r["bridges"]["mavlink"];
+            for kind in ["gps_input", "odometry"] {
+                let l = &b["send_latency"][kind];
+                let f = |k: &str| l[k].as_f64().unwrap_or(f64::NAN);
+                println!(
+                    "{:<8} {:<10} {:>6} {:>8} {:>7} {:>8.3}ms {:>8.3}ms {:>8.3}ms",
+                    name,
+                    kind,
+                    b["sent"][kind],
+                    b["dropped"],
+                    b["link_errors"],
+                    f("p50_us") / 1e3,
+                    f("p99_us") / 1e3,
+                    f("max_us") / 1e3
+                );
+            }
+            case["bridge"] = json!({
+                "sent": b["sent"], "link_errors": b["link_errors"], "dropped": b["dropped"],
+                "send_latency": b["send_latency"],
+            });
+        }
+        summary.insert(name.into(), case);
     }
-    let p99_without = e2e(&cases["without"], "p99_us");
-    let p99_with = e2e(&cases["with"], "p99_us");
+    let received = received.load(Ordering::Relaxed);
+    println!("\ndatagrams the sink received: {received}");
     let summary = json!({
         "seconds": args.seconds,
         "cores": args.cores,
-        "deadline_misses": {
-            "without": cases["without"]["end_to_end"]["deadline_misses"],
-            "with": cases["with"]["end_to_end"]["deadline_misses"],
-        },
-        "e2e_p99_us": {"without": p99_without, "with": p99_with},
-        "e2e_p99_ratio": p99_with / p99_without,
-        "bridge": {
-            "sent": b["sent"], "link_errors": b["link_errors"], "dropped": b["dropped"],
-            "send_latency": b["send_latency"],
-            "datagrams_received": received.load(Ordering::Relaxed),
-        },
+        "cases": summary,
+        "datagrams_received": received,
     });
-    println!(
-        "\ne2e p99 with the bridge / without: {:.3}; datagrams received: {}",
-        p99_with / p99_without,
-        received.load(Ordering::Relaxed)
-    );
     std::fs::create_dir_all(&args.out)?;
     let path = args.out.join("mavlink.json");
     std::fs::write(&path, serde_json::to_string_pretty(&summary)?)

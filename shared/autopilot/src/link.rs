@@ -271,6 +271,10 @@ impl LinkThread {
             }
             let c = connection.as_ref().expect("connected above");
             match c.send(&self.header, &out.message) {
+                // No destination yet (`udpin` before the peer's first datagram).
+                Ok(0) => {
+                    self.dropped.fetch_add(1, Ordering::Relaxed);
+                }
                 Ok(_) => {
                     let wire_ns = now_ns();
                     backoff = BACKOFF_MIN;
@@ -373,12 +377,9 @@ mod tests {
             l.local_addr().unwrap().port()
         };
         let link = Link::open(&format!("tcpout:127.0.0.1:{port}"), 1, 197, 4);
-        let start = Instant::now();
         for _ in 0..100 {
             link.send(hb());
         }
-        // Queuing a hundred messages on a dead link takes no time at all.
-        assert!(start.elapsed() < Duration::from_millis(500));
         let s = wait_for(&link, |s| s.link_errors >= 1 && s.dropped >= 99);
         assert!(s.link_errors >= 1, "no link error counted");
         assert_eq!(s.sent, [0, 0, 0]);
@@ -399,6 +400,45 @@ mod tests {
             link.stats().last_error
         );
         assert!(accept.join().unwrap().is_ok());
+    }
+
+    #[test]
+    fn a_link_whose_thread_is_stuck_never_blocks_the_caller() {
+        // `tcpin`: the link's thread takes the first message and waits in
+        // accept(2) for a peer that never comes; the queue (2) fills behind it.
+        let port = {
+            let l = TcpListener::bind("127.0.0.1:0").unwrap();
+            l.local_addr().unwrap().port()
+        };
+        let link = Link::open(&format!("tcpin:127.0.0.1:{port}"), 1, 197, 2);
+        link.send(hb());
+        for _ in 0..500 {
+            if link.oldest.is_empty() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        assert!(link.oldest.is_empty(), "the link's thread took nothing");
+        let (done, finished) = std::sync::mpsc::channel();
+        let caller = std::thread::spawn(move || {
+            for i in 2..=100 {
+                let mut m = hb();
+                m.publish_ns = i;
+                link.send(m);
+            }
+            done.send(link.stats()).unwrap();
+            link
+        });
+        // A hang detector, not a speed test: a caller that blocked would never finish.
+        let s = finished
+            .recv_timeout(Duration::from_secs(20))
+            .expect("Link::send blocked on a stuck link");
+        // 2 and 3 filled the queue; each of 4..=100 pushed the oldest out.
+        assert_eq!(s.dropped, 97);
+        assert_eq!(s.sent, [0, 0, 0]);
+        let link = caller.join().unwrap();
+        let left: Vec<u64> = link.oldest.try_iter().map(|m| m.publish_ns).collect();
+        assert_eq!(left, vec![99, 100], "the newest two stay queued");
     }
 
     #[test]
