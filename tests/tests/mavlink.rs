@@ -269,7 +269,7 @@ fn pymavlink_receives_heartbeat_gps_input_and_odometry_on_the_estimates() {
         assert_eq!(o["frame_id"].as_u64(), Some(1), "MAV_FRAME_LOCAL_NED");
         assert_eq!(
             o["estimator_type"].as_u64(),
-            Some(6),
+            Some(3),
             "MAV_ESTIMATOR_TYPE_VIO"
         );
         let cov = o["pose_covariance"].as_array().unwrap();

@@ -29,6 +29,9 @@ pub type Svc = ipc::Service;
 /// Publishers one topic allows: two instances of a stage during a swap, the
 /// launcher and a test's injector.
 const MAX_PUBLISHERS: usize = 6;
+/// Publishers the stats topic allows: every process of a run publishes there
+/// (the five stages, the bridges beside them, a swap's successor).
+const MAX_STATS_PUBLISHERS: usize = 16;
 /// Subscribers one topic allows.
 const MAX_SUBSCRIBERS: usize = 10;
 /// Nodes one topic allows.
@@ -79,6 +82,14 @@ impl Topic {
             Topic::Handover(stage) => format!("handover/{stage}"),
             Topic::Launcher => "launcher".into(),
             Topic::LauncherReply => "launcher-reply".into(),
+        }
+    }
+
+    /// Publishers the topic allows.
+    pub fn max_publishers(&self) -> usize {
+        match self {
+            Topic::Stats => MAX_STATS_PUBLISHERS,
+            _ => MAX_PUBLISHERS,
         }
     }
 
@@ -170,7 +181,7 @@ impl Bus {
         self.node
             .service_builder(&name)
             .event()
-            .max_notifiers(MAX_PUBLISHERS + 2)
+            .max_notifiers(topic.max_publishers() + 2)
             .max_listeners(MAX_SUBSCRIBERS)
             .max_nodes(MAX_NODES)
             .open_or_create()
@@ -198,7 +209,7 @@ impl Bus {
         self.node
             .service_builder(&name)
             .publish_subscribe::<T>()
-            .max_publishers(MAX_PUBLISHERS)
+            .max_publishers(topic.max_publishers())
             .max_subscribers(MAX_SUBSCRIBERS)
             .max_nodes(MAX_NODES)
             .subscriber_max_buffer_size(buffer)
