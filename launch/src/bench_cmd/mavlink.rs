@@ -35,6 +35,11 @@ pub struct MavlinkBenchArgs {
     pub out: PathBuf,
 }
 
+/// A count of the report as text for the table (`-` when missing).
+fn count(v: &Value) -> String {
+    v.as_u64().map_or("-".into(), |n| n.to_string())
+}
+
 /// The cases: name, and the UDP port the bridge sends to (none: no bridge).
 fn cases(heard: u16, unheard: u16) -> [(&'static str, Option<u16>); 3] {
     [
@@ -97,7 +102,7 @@ pub fn run(args: &MavlinkBenchArgs) -> Result<()> {
         println!(
             "{:<8} {:>7} {:>7.2}ms {:>7.2}ms {:>7.2}ms {:>10.3}",
             name,
-            r["end_to_end"]["deadline_misses"],
+            count(&r["end_to_end"]["deadline_misses"]),
             e2e(r, "p50_us") / 1e3,
             e2e(r, "p99_us") / 1e3,
             e2e(r, "max_us") / 1e3,
@@ -126,9 +131,9 @@ pub fn run(args: &MavlinkBenchArgs) -> Result<()> {
                     "{:<8} {:<10} {:>6} {:>8} {:>7} {:>8.3}ms {:>8.3}ms {:>8.3}ms",
                     name,
                     kind,
-                    b["sent"][kind],
-                    b["dropped"],
-                    b["link_errors"],
+                    count(&b["sent"][kind]),
+                    count(&b["dropped"]),
+                    count(&b["link_errors"]),
                     f("p50_us") / 1e3,
                     f("p99_us") / 1e3,
                     f("max_us") / 1e3
