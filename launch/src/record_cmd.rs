@@ -73,6 +73,7 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         stall_timeout: 10.0,
         build_missing: true,
         check: false,
+        mavlink: None,
     };
     let mut config = prepare(&run_args)?;
     if config.replay.is_some() {
@@ -83,7 +84,7 @@ pub fn run(args: &RecordArgs) -> Result<()> {
     let path = config.out.join("pipeline.json");
     std::fs::write(&path, serde_json::to_string_pretty(&config)?)
         .with_context(|| format!("cannot write {}", path.display()))?;
-    let summary = launch(&run_args.launch_options(), &config)?;
+    let summary = launch(&run_args.launch_options(&config), &config)?;
 
     let start = config.launch_state()?;
     let manifest = Manifest {

@@ -27,6 +27,9 @@ use super::{plots, report};
 pub struct LaunchOptions {
     /// CPUs to pin the processes to.
     pub cores: Vec<usize>,
+    /// Processes to supervise beside the five stages (`--mavlink`; see
+    /// [`BRIDGES`](super::supervisor::BRIDGES)).
+    pub bridges: Vec<String>,
     /// Swaps at ticks (`--swap-at STAGE@TICK`).
     pub swap_at: Vec<(String, u64)>,
     /// SIGKILLs at ticks (`--kill-at STAGE@TICK`).
@@ -86,7 +89,11 @@ impl<'a> Launcher<'a> {
         doorbell: &'a Doorbell,
     ) -> Result<Self> {
         let mut recorder = Recorder::new(bus, doorbell, config)?;
-        let names = STAGES.iter().map(|s| s.to_string()).collect();
+        let names = STAGES
+            .iter()
+            .map(|s| s.to_string())
+            .chain(args.bridges.iter().cloned())
+            .collect();
         let mut supervisor = Supervisor::new(bus, names, config, &args.cores)?;
         supervisor.start_all(&mut recorder)?;
         let flight_start = now_ns();

@@ -5,12 +5,14 @@
 //! serve, finish), which hears the bus through the `recorder` and acts on the
 //! processes through the `supervisor` (one `process` each; `recovery` is the
 //! state a restarted stage is given) following the `schedule` of swaps and
-//! kills, with the `watchdog` against stalls; `report` and `plots` write what
+//! kills, with the `watchdog` against stalls (`mavlink`: the bridge's config,
+//! recovery state and report block); `report` and `plots` write what
 //! the flight gave (the `evaluator`'s figures).
 
 pub mod bootstrap;
 pub mod evaluator;
 pub mod launcher;
+pub mod mavlink;
 pub mod plots;
 pub mod preflight;
 pub mod process;

@@ -11,8 +11,8 @@ use super::evaluator::Trace;
 /// The hand-over for instance `successor` of `stage`, from `trace`: the
 /// source's true state and clock, the features and ransac stages' prior (the
 /// PKF's newest estimate), the PKF's estimate and covariance, the control
-/// stage's newest command. A process without a state of its own gets an
-/// empty one.
+/// stage's newest command, the MAVLink bridge's newest estimate and fix.
+/// A process without a state of its own gets an empty one.
 pub fn recovery_handover(
     stage: &str,
     trace: &Trace,
@@ -57,6 +57,7 @@ pub fn recovery_handover(
             Some(c) => (c.stamp.tick, c.accel.to_vec()),
             None => (none, Vec::new()),
         },
+        "mavlink" => super::mavlink::recovery_state(trace),
         _ => (none, Vec::new()),
     };
     let mut h = Handover {

@@ -11,7 +11,7 @@ use lodestar_stage::{Mode, PipelineConfig};
 use super::launcher::{launch, LaunchOptions};
 use super::process;
 use super::scenario::{resolve, ScenarioFile};
-use super::supervisor::STAGES;
+use super::supervisor::{bridges, BRIDGES, STAGES};
 
 /// `lodestar run`
 #[derive(Args, Clone, Debug)]
@@ -60,13 +60,20 @@ pub struct RunArgs {
     /// tick rate) and exit without flying: 0 when it passes, 1 when not.
     #[arg(long)]
     pub check: bool,
+    /// Run the MAVLink bridge, sending to ADDR (`udpout:HOST:PORT`,
+    /// `tcpout:HOST:PORT`, `serial:DEVICE:BAUD`); the scenario's `[mavlink]`
+    /// table sets the rest.
+    #[arg(long, value_name = "ADDR")]
+    pub mavlink: Option<String>,
 }
 
 impl RunArgs {
-    /// What the flags ask of the launcher.
-    pub(crate) fn launch_options(&self) -> LaunchOptions {
+    /// What the flags ask of the launcher for the run `config` describes
+    /// (its bridges: `--mavlink` or the scenario's `[mavlink]` table).
+    pub(crate) fn launch_options(&self, config: &PipelineConfig) -> LaunchOptions {
         LaunchOptions {
             cores: self.cores.clone(),
+            bridges: bridges(config),
             swap_at: self.swap_at.clone(),
             kill_at: self.kill_at.clone(),
             stall_timeout_s: self.stall_timeout,
@@ -78,10 +85,11 @@ fn parse_at(text: &str) -> Result<(String, u64), String> {
     let (stage, tick) = text
         .split_once('@')
         .ok_or_else(|| format!("'{text}': expected STAGE@TICK"))?;
-    if !STAGES.contains(&stage) {
+    if !STAGES.contains(&stage) && !BRIDGES.contains(&stage) {
         return Err(format!(
-            "'{stage}': not a stage (one of {})",
-            STAGES.join(", ")
+            "'{stage}': not a stage (one of {}, {})",
+            STAGES.join(", "),
+            BRIDGES.join(", ")
         ));
     }
     let tick = tick
@@ -105,7 +113,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
     if args.check {
         return Ok(());
     }
-    let summary = launch(&args.launch_options(), &config)?;
+    let summary = launch(&args.launch_options(&config), &config)?;
     println!("{summary}");
     Ok(())
 }
@@ -133,6 +141,7 @@ pub(crate) fn prepare(args: &RunArgs) -> Result<PipelineConfig> {
         );
     }
     config.seed = args.seed;
+    super::mavlink::apply(&mut config, args)?;
     config.out =
         std::path::absolute(&args.out).with_context(|| format!("--out {}", args.out.display()))?;
     if let Some(d) = args.duration {

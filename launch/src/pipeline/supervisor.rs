@@ -29,6 +29,20 @@ use super::watchdog::Stall;
 /// The five stages, in pipeline order.
 pub const STAGES: [&str; 5] = ["source", "features", "ransac", "pkf", "control"];
 
+/// Processes a run may add beside the five stages (docs/design.md: never
+/// waited on, but supervised, swapped and restarted like the stages).
+pub const BRIDGES: [&str; 1] = ["mavlink"];
+
+/// The bridges the run `config` describes enables, in the order they join
+/// the supervisor's list after the stages.
+pub fn bridges(config: &PipelineConfig) -> Vec<String> {
+    let mut out = Vec::new();
+    if config.mavlink.is_some() {
+        out.push("mavlink".to_string());
+    }
+    out
+}
+
 /// The stage that flies: it starts last, and its exit with code 0 ends the flight.
 const SOURCE: &str = "source";
 
