@@ -5,4 +5,5 @@
 pub mod opencv_peer;
 pub mod pose_vs_poselib;
 pub mod poselib_peer;
+pub mod pyvenv;
 pub mod timing;

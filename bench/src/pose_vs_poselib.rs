@@ -44,7 +44,7 @@ pub struct Config {
 
 impl Default for Config {
     fn default() -> Self {
-        let root = crate::poselib_peer::workspace_root();
+        let root = crate::pyvenv::workspace_root();
         Self {
             sizes: vec![500, 800],
             outlier_ratios: vec![0.75, 0.8, 0.85],

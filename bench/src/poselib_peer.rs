@@ -12,6 +12,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 
 use lodestar_geometry::PinholeCamera;
+
+use crate::pyvenv::{venv_python, workspace_root};
 use nalgebra::{Vector2, Vector3};
 use serde_json::{json, Value};
 
@@ -91,28 +93,6 @@ pub struct PoseLibPeer {
     pub version: String,
 }
 
-/// The workspace root (bench/..).
-pub fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-/// Makes (once) the pinned venv and returns its python.
-pub fn venv_python() -> Result<PathBuf, PeerError> {
-    let script = workspace_root().join("tests/python/venv.sh");
-    let out = Command::new("bash")
-        .arg(&script)
-        .output()
-        .map_err(|e| PeerError::Venv(format!("{}: {e}", script.display())))?;
-    if !out.status.success() {
-        return Err(PeerError::Venv(String::from_utf8_lossy(&out.stderr).into()));
-    }
-    let python = String::from_utf8_lossy(&out.stdout).trim().to_string();
-    if python.is_empty() {
-        return Err(PeerError::Venv("venv.sh printed no python path".into()));
-    }
-    Ok(PathBuf::from(python))
-}
-
 impl PoseLibPeer {
     /// Writes `problems` to `problems_file` and starts the peer on them.
     pub fn start(
@@ -120,7 +100,7 @@ impl PoseLibPeer {
         ransac: PeerRansac,
         problems_file: &Path,
     ) -> Result<Self, PeerError> {
-        let python = venv_python()?;
+        let python = venv_python().map_err(PeerError::Venv)?;
         let doc = json!({
             "ransac": {
                 "max_reproj_error": ransac.threshold_px,

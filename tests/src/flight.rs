@@ -69,12 +69,17 @@ pub fn scratch(name: &str) -> PathBuf {
 
 /// The default scenario over the shared test world.
 pub fn default_scenario(dir: &Path) -> PathBuf {
+    default_scenario_with(dir, "")
+}
+
+/// [`default_scenario`] with `extra` TOML (tables such as `[mavlink]`) after its keys.
+pub fn default_scenario_with(dir: &Path, extra: &str) -> PathBuf {
     let (world, map) = default_world();
     let path = dir.join("scenario.toml");
     std::fs::write(
         &path,
         format!(
-            "name = \"default\"\nworld = \"{}\"\nmap = \"{}\"\n",
+            "name = \"default\"\nworld = \"{}\"\nmap = \"{}\"\n{extra}",
             world.display(),
             map.display()
         ),

@@ -17,7 +17,8 @@ use std::process::{Child, Command, Stdio};
 use lodestar_autopilot::dialect::MavMessage;
 use lodestar_autopilot::mavlink::MavlinkReader;
 use lodestar_tests::flight::{
-    default_world, estimates, report, run_command, run_name, scratch, succeed,
+    default_scenario_with, default_world, estimates, report, run_command, run_name, scratch,
+    succeed,
 };
 use lodestar_tests::{binary, lodestar};
 use serde_json::Value;
@@ -32,39 +33,13 @@ fn repo() -> PathBuf {
 
 /// The venv's python, made on first use (`tests/python/venv.sh`).
 fn python() -> PathBuf {
-    let out = Command::new("bash")
-        .arg(repo().join("tests/python/venv.sh"))
-        .output()
-        .expect("bash runs tests/python/venv.sh");
-    assert!(
-        out.status.success(),
-        "tests/python/venv.sh failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stdout = String::from_utf8(out.stdout).unwrap();
-    PathBuf::from(
-        stdout
-            .lines()
-            .last()
-            .expect("venv.sh prints the python")
-            .trim(),
-    )
+    lodestar_bench::pyvenv::venv_python()
+        .unwrap_or_else(|e| panic!("tests/python/venv.sh failed:\n{e}"))
 }
 
 /// The default scenario over the test world with a `[mavlink]` table.
 fn scenario(dir: &Path, mavlink: &str) -> PathBuf {
-    let (world, map) = default_world();
-    let path = dir.join("scenario.toml");
-    std::fs::write(
-        &path,
-        format!(
-            "name = \"default\"\nworld = \"{}\"\nmap = \"{}\"\n{mavlink}",
-            world.display(),
-            map.display()
-        ),
-    )
-    .unwrap();
-    path
+    default_scenario_with(dir, mavlink)
 }
 
 /// `trace.csv` rows by tick, as named fields.

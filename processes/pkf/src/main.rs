@@ -9,12 +9,11 @@ use std::collections::VecDeque;
 use std::time::Duration;
 
 use anyhow::{ensure, Result};
-use lodestar_filter::{
-    Bearing, BearingFrame, BearingNoise, ElevationForm, Estimate, Pkf, Timeline,
-};
+use lodestar_filter::{BearingNoise, ElevationForm, Estimate, Pkf, Timeline};
 use lodestar_messages::{EstimateMsg, Fix, FixStatus, Stamp, Tick};
 use lodestar_stage::{
-    main_of, now_ns, Context, Flow, Harness, Input, Mode, Output, Stage, TickWindow, Topic,
+    bearing_frame, main_of, now_ns, Context, Flow, Harness, Input, Mode, Output, Stage, TickWindow,
+    Topic,
 };
 use nalgebra::{Matrix6, Vector3, Vector6};
 
@@ -197,22 +196,7 @@ impl PkfStage {
             return Ok(true); // applied already, here or by the predecessor
         }
         if f.status() == Some(FixStatus::Ok) {
-            let bearings: Vec<Bearing> = f
-                .entries()
-                .iter()
-                .map(|b| Bearing {
-                    landmark: Vector3::from(b.landmark),
-                    phi: b.phi,
-                    lambda: b.lambda,
-                    tan_sigma: Some(b.tan_sigma),
-                })
-                .collect();
-            let a = &f.attitude_covariance;
-            let attitude = nalgebra::Matrix3::from_fn(|i, j| a[i][j]);
-            let frame = BearingFrame {
-                bearings,
-                attitude_covariance: (attitude != nalgebra::Matrix3::zeros()).then_some(attitude),
-            };
+            let frame = bearing_frame(f);
             match timeline.correct_frame(tick, &frame) {
                 Ok(c) => {
                     self.bearings_accepted += c.accepted as u64;

@@ -9,9 +9,7 @@ use std::mem::{size_of, MaybeUninit};
 use std::path::Path;
 
 use lodestar_control::TrackingController;
-use lodestar_filter::{
-    Bearing, BearingFrame, BearingNoise, ElevationForm, Estimate, Pkf, Timeline,
-};
+use lodestar_filter::{BearingNoise, ElevationForm, Estimate, Pkf, Timeline};
 use lodestar_flight::{AccelerationLimits, MotionModel, ReferenceTrajectory, TrueUav};
 use lodestar_geometry::{estimate_pose, PinholeCamera, PoseOptions};
 use lodestar_messages::{
@@ -19,7 +17,7 @@ use lodestar_messages::{
     FrameHeader, Handover, Invalid, LauncherRequest, Matches, StageRequest, StageStats, Stamp,
     Tick, Truth, Validate,
 };
-use lodestar_stage::TickWindow;
+use lodestar_stage::{bearing_frame, TickWindow};
 use nalgebra::{Matrix6, Vector3, Vector6};
 use rand::SeedableRng;
 
@@ -327,23 +325,7 @@ impl Messages {
                     timeline.advance(&Vector3::zeros());
                 }
                 if f.status() == Some(FixStatus::Ok) {
-                    let bearings: Vec<Bearing> = f
-                        .entries()
-                        .iter()
-                        .map(|b| Bearing {
-                            landmark: Vector3::from(b.landmark),
-                            phi: b.phi,
-                            lambda: b.lambda,
-                            tan_sigma: Some(b.tan_sigma),
-                        })
-                        .collect();
-                    let a = &f.attitude_covariance;
-                    let attitude = nalgebra::Matrix3::from_fn(|i, j| a[i][j]);
-                    let frame = BearingFrame {
-                        bearings,
-                        attitude_covariance: (attitude != nalgebra::Matrix3::zeros())
-                            .then_some(attitude),
-                    };
+                    let frame = bearing_frame(&f);
                     if let Ok(c) = timeline.correct_frame(f.stamp.tick, &frame) {
                         assert_finite("a validated fix", &c.estimate);
                     }

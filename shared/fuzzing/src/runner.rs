@@ -289,32 +289,41 @@ fn name_hash(name: &str) -> u64 {
     h
 }
 
-/// Saves a failing input beside a text file saying what it did.
-fn save(
-    dir: &Path,
-    target: &str,
-    case: u64,
-    file: &SeedFile,
-    bytes: &[u8],
-    message: &str,
-) -> String {
-    let base = file.name.replace(['/', '\\'], "_");
-    let path = dir.join(format!("{target}-case{case}-{base}"));
-    let saved = std::fs::create_dir_all(dir)
-        .and_then(|_| std::fs::write(&path, bytes))
-        .and_then(|_| {
-            std::fs::write(
-                // Beside it, not over it (the input may itself end in .txt).
-                PathBuf::from(format!("{}.what.txt", path.display())),
-                format!(
-                    "target {target}, case {case}, file {}\n{message}\n",
-                    file.name
-                ),
-            )
-        });
-    match saved {
-        Ok(()) => path.display().to_string(),
-        Err(e) => format!("not saved ({}: {e})", path.display()),
+impl Failure {
+    /// The failure of `case`, its input saved in `dir` beside a text file
+    /// saying what it did (`saved` says where, or why it could not be).
+    fn saved(
+        dir: &Path,
+        target: &str,
+        case: u64,
+        file: &SeedFile,
+        bytes: &[u8],
+        message: String,
+    ) -> Self {
+        let base = file.name.replace(['/', '\\'], "_");
+        let path = dir.join(format!("{target}-case{case}-{base}"));
+        let written = std::fs::create_dir_all(dir)
+            .and_then(|_| std::fs::write(&path, bytes))
+            .and_then(|_| {
+                std::fs::write(
+                    // Beside it, not over it (the input may itself end in .txt).
+                    PathBuf::from(format!("{}.what.txt", path.display())),
+                    format!(
+                        "target {target}, case {case}, file {}\n{message}\n",
+                        file.name
+                    ),
+                )
+            });
+        let saved = match written {
+            Ok(()) => path.display().to_string(),
+            Err(e) => format!("not saved ({}: {e})", path.display()),
+        };
+        Self {
+            case,
+            file: file.name.clone(),
+            message,
+            saved,
+        }
     }
 }
 
@@ -429,38 +438,18 @@ pub fn run_target(
             }
             Ok(Answer::Panicked(message)) => {
                 report.panics += 1;
-                let saved = save(
-                    &options.out.join("crashes"),
-                    name,
-                    case,
-                    file,
-                    &bytes,
-                    &message,
-                );
-                report.failures.push(Failure {
-                    case,
-                    file: file.name.clone(),
-                    message,
-                    saved,
-                });
+                let dir = options.out.join("crashes");
+                report
+                    .failures
+                    .push(Failure::saved(&dir, name, case, file, &bytes, message));
             }
             Err(mpsc::RecvTimeoutError::Timeout) | Err(mpsc::RecvTimeoutError::Disconnected) => {
                 report.hangs += 1;
                 let message = format!("no answer within {} ms", options.timeout.as_millis());
-                let saved = save(
-                    &options.out.join("hangs"),
-                    name,
-                    case,
-                    file,
-                    &bytes,
-                    &message,
-                );
-                report.failures.push(Failure {
-                    case,
-                    file: file.name.clone(),
-                    message,
-                    saved,
-                });
+                let dir = options.out.join("hangs");
+                report
+                    .failures
+                    .push(Failure::saved(&dir, name, case, file, &bytes, message));
                 if report.hangs >= options.max_hangs {
                     break;
                 }

@@ -7,6 +7,7 @@
 pub mod bus;
 pub mod clock;
 pub mod config;
+pub mod fix;
 pub mod harness;
 pub mod metrics;
 pub mod prior;
@@ -16,6 +17,7 @@ pub mod window;
 pub use bus::{Bus, FrameInput, FrameOutput, Input, Output, Topic};
 pub use clock::now_ns;
 pub use config::{CameraConfig, MavlinkConfig, Mode, PipelineConfig, ReplayConfig};
+pub use fix::bearing_frame;
 pub use harness::{main_of, Context, Flow, Harness, Stage, StageArgs};
 pub use metrics::{Metrics, StageRecord};
 pub use sequence::FrameSequence;
