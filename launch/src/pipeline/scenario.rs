@@ -42,6 +42,8 @@ pub struct ScenarioFile {
     pub max_features: Option<usize>,
     /// Detect at the template's ground resolution.
     pub match_resolution: Option<bool>,
+    /// Grid the frame's points are spread over, columns and rows.
+    pub feature_grid: Option<[usize; 2]>,
     /// Pixel noise, px.
     pub pixel_sigma: Option<f64>,
     /// Map landmark errors, m.
@@ -109,6 +111,7 @@ pub fn default_config() -> PipelineConfig {
         detector: "orb".into(),
         max_features: 1500,
         match_resolution: true,
+        feature_grid: lodestar_stage::config::default_feature_grid(),
         pixel_sigma: 1.5,
         // Template features lifted through a 2 m DEM: about a pixel of the
         // 2 m template horizontally, the DEM's interpolation error vertically.
@@ -156,6 +159,7 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
         detector,
         max_features,
         match_resolution,
+        feature_grid,
         pixel_sigma,
         landmark_sigma,
         max_bearings,

@@ -6,7 +6,7 @@
 //! overwritten before this stage got to it is counted as dropped.
 
 use anyhow::{bail, Context as _, Result};
-use lodestar_features::{Detector, DetectorKind};
+use lodestar_features::{Detector, DetectorKind, Grid};
 use lodestar_geometry::PinholeCamera;
 use lodestar_mapdb::{match_frame, match_frame_guided, FrameMatchOptions, MapDatabase};
 use lodestar_messages::{CorrespondenceMsg, EstimateMsg, Matches, Stamp, MAX_CORRESPONDENCES};
@@ -59,7 +59,11 @@ impl Features {
                 map.detector
             );
         }
-        let detector = Detector::new(kind.in_flight(), config.max_features)?;
+        let mut detector = Detector::new(kind.in_flight(), config.max_features)?;
+        let [columns, rows] = config.feature_grid;
+        if columns * rows > 1 && matches!(kind.in_flight(), DetectorKind::Orb) {
+            detector = detector.with_spread(Grid { columns, rows })?;
+        }
         h.wake_on(&Topic::Frames)?;
         h.wake_on(&Topic::Estimates)?;
         let bus = h.bus();

@@ -219,8 +219,84 @@ pub struct Detector {
     inner: Ptr<Feature2D>,
     max_features: usize,
     budget: Option<Duration>,
+    spread: Option<Grid>,
     /// Time of the last extraction.
     pub last_time: Duration,
+}
+
+/// Candidates a spread detector finds per point it keeps.
+const CANDIDATES_PER_POINT: usize = 2;
+
+/// A grid of equal cells over the frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Grid {
+    /// Cells across.
+    pub columns: usize,
+    /// Cells down.
+    pub rows: usize,
+}
+
+impl Grid {
+    fn cells(&self) -> usize {
+        self.columns * self.rows
+    }
+
+    fn cell(&self, x: f32, y: f32, width: usize, height: usize) -> usize {
+        let c = ((x.max(0.0) as usize * self.columns) / width.max(1)).min(self.columns - 1);
+        let r = ((y.max(0.0) as usize * self.rows) / height.max(1)).min(self.rows - 1);
+        r * self.columns + c
+    }
+}
+
+/// Indices of at most `keep` of the points `(cell, response)`, taken a cell
+/// at a time in turn, each cell's strongest first, until `keep` are taken or
+/// none are left: cells with few points give all they have, the rest share
+/// the remainder evenly.
+fn spread_over_cells(points: &[(usize, f32)], cells: usize, keep: usize) -> Vec<usize> {
+    let mut by_cell: Vec<Vec<usize>> = vec![Vec::new(); cells];
+    for (i, &(cell, _)) in points.iter().enumerate() {
+        by_cell[cell].push(i);
+    }
+    for members in &mut by_cell {
+        // Weakest first, so that `pop` takes the strongest.
+        members.sort_by(|&a, &b| points[a].1.total_cmp(&points[b].1));
+    }
+    let mut order = Vec::with_capacity(keep.min(points.len()));
+    while order.len() < keep {
+        let before = order.len();
+        for members in &mut by_cell {
+            if order.len() == keep {
+                break;
+            }
+            if let Some(i) = members.pop() {
+                order.push(i);
+            }
+        }
+        if order.len() == before {
+            break;
+        }
+    }
+    order
+}
+
+/// Scale between ORB's pyramid levels.
+const ORB_SCALE_FACTOR: f64 = 1.2;
+
+/// Where OpenCV's ORB keypoint `k` of a `width` x `height` image lies in
+/// the image's pixels. ORB finds a point at integer pixel `x` of pyramid
+/// level `o`, the image resized to `round(width / 1.2^o)` columns (so each
+/// level pixel spans `r = width / columns` image pixels, and its centre is at
+/// `(x + 0.5) r - 0.5`, OpenCV's `resize` convention), and reports `x 1.2^o`.
+/// Uncorrected, a level-7 point lies 1.3 px up and to the left: 13 m on a
+/// 10 m template, in the template's axes on the map side and in the camera's
+/// on the frame side, so the two sides' offsets do not cancel.
+fn orb_pixel(k: &KeyPoint, width: usize, height: usize) -> Vector2<f64> {
+    let s = ORB_SCALE_FACTOR.powi(k.octave().max(0));
+    let centre = |reported: f32, size: usize| {
+        let span = size as f64 / (size as f64 / s).round().max(1.0);
+        (reported as f64 / s + 0.5) * span - 0.5
+    };
+    Vector2::new(centre(k.pt().x, width), centre(k.pt().y, height))
 }
 
 fn create(kind: DetectorKind, max_features: usize) -> opencv::Result<Ptr<Feature2D>> {
@@ -228,7 +304,7 @@ fn create(kind: DetectorKind, max_features: usize) -> opencv::Result<Ptr<Feature
     let orb = |n: i32| {
         features2d::ORB::create(
             n,
-            1.2,
+            ORB_SCALE_FACTOR as f32,
             8,
             31,
             0,
@@ -281,6 +357,7 @@ impl Detector {
             inner: create(kind, max_features)?,
             max_features,
             budget: None,
+            spread: None,
             last_time: Duration::ZERO,
         })
     }
@@ -291,6 +368,22 @@ impl Detector {
     pub fn with_budget(mut self, budget: Duration) -> Self {
         self.budget = Some(budget);
         self
+    }
+
+    /// Keeping points spread over a `grid` of the frame: the detector looks
+    /// for `CANDIDATES_PER_POINT` times the limit, and the limit is filled a
+    /// point per cell in turn, each cell's strongest first.
+    pub fn with_spread(mut self, grid: Grid) -> Result<Self, FeatureError> {
+        self.spread = Some(grid);
+        self.inner = create(self.kind, self.candidates())?;
+        Ok(self)
+    }
+
+    fn candidates(&self) -> usize {
+        match self.spread {
+            Some(_) => self.max_features * CANDIDATES_PER_POINT,
+            None => self.max_features,
+        }
     }
 
     /// The kind.
@@ -348,13 +441,28 @@ impl Detector {
         debug_assert_eq!(mat.typ(), CV_8UC1);
         let mut keypoints: Vector<KeyPoint> = Vector::new();
         let mut descriptors = Mat::default();
-        self.inner.detect_and_compute(
-            &mat,
-            &cv::no_array(),
-            &mut keypoints,
-            &mut descriptors,
-            false,
-        )?;
+        if let Some(grid) = self.spread {
+            // Descriptors only of the points kept: the candidates cost their
+            // detection alone.
+            let mut found: Vector<KeyPoint> = Vector::new();
+            self.inner.detect(&mat, &mut found, &cv::no_array())?;
+            let cells: Vec<(usize, f32)> = found
+                .iter()
+                .map(|k| (grid.cell(k.pt().x, k.pt().y, width, height), k.response()))
+                .collect();
+            for i in spread_over_cells(&cells, grid.cells(), self.max_features) {
+                keypoints.push(found.get(i)?);
+            }
+            self.inner.compute(&mat, &mut keypoints, &mut descriptors)?;
+        } else {
+            self.inner.detect_and_compute(
+                &mat,
+                &cv::no_array(),
+                &mut keypoints,
+                &mut descriptors,
+                false,
+            )?;
+        }
         // Keep the strongest `max_features` (SIFT and AKAZE ignore or lack a limit).
         let mut order: Vec<usize> = (0..keypoints.len()).collect();
         if order.len() > self.max_features {
@@ -378,7 +486,10 @@ impl Detector {
         let mut responses = Vec::with_capacity(order.len());
         for (row, &i) in order.iter().enumerate() {
             let k = keypoints.get(i)?;
-            points.push(Vector2::new(k.pt().x as f64, k.pt().y as f64));
+            points.push(match self.kind {
+                DetectorKind::Orb => orb_pixel(&k, width, height),
+                _ => Vector2::new(k.pt().x as f64, k.pt().y as f64),
+            });
             responses.push(k.response());
             let src = descriptors.row(i as i32)?;
             let mut dst = kept.row_mut(row as i32)?;
@@ -404,7 +515,7 @@ impl Detector {
         if n != self.max_features {
             self.max_features = n;
             if matches!(self.kind, DetectorKind::Orb) {
-                self.inner = create(self.kind, n)?;
+                self.inner = create(self.kind, self.candidates())?;
             }
         }
         Ok(())
@@ -591,5 +702,166 @@ mod downscale_tests {
         // Area weights keep the mean (up to f32 weight rounding); rounding
         // each output pixel to an integer moves it by at most 0.5.
         assert!((mean(&small) - mean(&image)).abs() < 1.0);
+    }
+}
+
+#[cfg(test)]
+mod spread_tests {
+    use super::{spread_over_cells, Grid};
+
+    #[test]
+    fn each_cell_gives_its_strongest_in_turn() {
+        // Cell 0 has four strong points, cell 1 one weak, cell 2 two.
+        let points = [
+            (0, 9.0),
+            (0, 8.0),
+            (0, 7.0),
+            (0, 6.0),
+            (1, 0.5),
+            (2, 2.0),
+            (2, 3.0),
+        ];
+        assert_eq!(spread_over_cells(&points, 3, 3), vec![0, 4, 6]);
+        // Cell 1 runs out; the others share the rest, strongest first.
+        assert_eq!(spread_over_cells(&points, 3, 6), vec![0, 4, 6, 1, 5, 2]);
+        // Asked for more than there are: all of them, once.
+        let mut all = spread_over_cells(&points, 3, 100);
+        all.sort_unstable();
+        assert_eq!(all, (0..points.len()).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn grid_cells_cover_the_frame_edge_to_edge() {
+        let g = Grid {
+            columns: 16,
+            rows: 12,
+        };
+        assert_eq!(g.cell(0.0, 0.0, 640, 480), 0);
+        assert_eq!(g.cell(39.9, 0.0, 640, 480), 0);
+        assert_eq!(g.cell(40.0, 0.0, 640, 480), 1);
+        assert_eq!(g.cell(639.7, 479.6, 640, 480), 16 * 12 - 1);
+        // Points just outside (ORB keeps a border, but refinement may not) clamp.
+        assert_eq!(g.cell(-0.4, 480.2, 640, 480), 11 * 16);
+    }
+}
+
+#[cfg(test)]
+mod orb_position_tests {
+    use super::{Detector, DetectorKind, Grid};
+    use opencv::prelude::MatTraitConst;
+
+    /// A textured 640x480 image: overlapping bright and dark discs of many
+    /// sizes (corners at every scale), from a fixed linear congruential draw.
+    fn texture(w: usize, h: usize) -> Vec<u8> {
+        let mut state = 12345u64;
+        let mut draw = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) as f64 / (1u64 << 31) as f64
+        };
+        let mut image = vec![128f64; w * h];
+        for _ in 0..600 {
+            let (cx, cy, r, v) = (
+                draw() * w as f64,
+                draw() * h as f64,
+                2.0 + draw() * 25.0,
+                draw() * 160.0 - 80.0,
+            );
+            let (x0, x1) = ((cx - r).max(0.0) as usize, ((cx + r) as usize + 1).min(w));
+            let (y0, y1) = ((cy - r).max(0.0) as usize, ((cy + r) as usize + 1).min(h));
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    if (x as f64 - cx).hypot(y as f64 - cy) < r {
+                        image[y * w + x] += v;
+                    }
+                }
+            }
+        }
+        image.iter().map(|&p| p.clamp(0.0, 255.0) as u8).collect()
+    }
+
+    /// The same corner seen in the image and in the image turned by 180
+    /// degrees must come out at the same place. ORB reports a point of
+    /// pyramid level `o` at `x 1.2^o`, offset by `(1.2^o - 1) / 2` px towards
+    /// the origin in both images, so uncorrected the pairs disagree by
+    /// `1.2^o - 1` px (0.44 px at level 2, 2.6 px at level 7).
+    #[test]
+    fn orb_points_are_where_the_corner_is_at_every_pyramid_level() {
+        let (w, h) = (640, 480);
+        let image = texture(w, h);
+        let turned: Vec<u8> = image.iter().rev().copied().collect();
+        let mut detector = Detector::new(DetectorKind::Orb, 3000).unwrap();
+        let a = detector.detect(&image, w, h).unwrap();
+        let b = detector.detect(&turned, w, h).unwrap();
+        // Pairs: the same Harris response (it is symmetric under the turn)
+        // within 4 px of the turned-back position.
+        let mut offsets = Vec::new();
+        for (i, p) in a.points.iter().enumerate() {
+            for (j, q) in b.points.iter().enumerate() {
+                let back = nalgebra::Vector2::new((w - 1) as f64 - q.x, (h - 1) as f64 - q.y);
+                let same = (a.responses[i] - b.responses[j]).abs() <= 1e-4 * a.responses[i].abs();
+                if same && (back - p).norm() < 4.0 {
+                    offsets.push(back - p);
+                }
+            }
+        }
+        assert!(offsets.len() > 300, "{} pairs", offsets.len());
+        let n = offsets.len() as f64;
+        let mean = offsets.iter().sum::<nalgebra::Vector2<f64>>() / n;
+        // Uncorrected the mean is 0.8-0.9 px per axis over the mix of levels;
+        // cv::resize's rounding of level sizes leaves well under 0.1 px.
+        assert!(mean.norm() < 0.1, "mean offset {mean:?} over {n} pairs");
+    }
+
+    /// Spread points reach the frame's weak corners: with the right half at
+    /// half the contrast, the 800 strongest points all lie in the left half
+    /// (65 of 192 cells), the spread ones reach into the right (101 cells,
+    /// 29 points there), as far as the twice as many candidates go.
+    #[test]
+    fn spread_points_fill_the_cells_a_plain_detector_leaves_empty() {
+        let (w, h) = (640, 480);
+        let mut image = texture(w, h);
+        // Low contrast on the right half: its corners are weak.
+        for y in 0..h {
+            for x in w / 2..w {
+                let p = &mut image[y * w + x];
+                *p = (128 + (*p as i32 - 128) / 2) as u8;
+            }
+        }
+        let grid = Grid {
+            columns: 16,
+            rows: 12,
+        };
+        let occupied = |f: &super::Features| {
+            let mut cells = [false; 192];
+            for p in &f.points {
+                cells[grid.cell(p.x as f32, p.y as f32, w, h)] = true;
+            }
+            cells.iter().filter(|&&c| c).count()
+        };
+        let plain = Detector::new(DetectorKind::Orb, 800)
+            .unwrap()
+            .detect(&image, w, h)
+            .unwrap();
+        let spread = Detector::new(DetectorKind::Orb, 800)
+            .unwrap()
+            .with_spread(grid)
+            .unwrap()
+            .detect(&image, w, h)
+            .unwrap();
+        assert!(
+            spread.len() >= 790 && spread.len() <= 800,
+            "{} points",
+            spread.len()
+        );
+        assert_eq!(spread.descriptors.rows() as usize, spread.len());
+        let right = |f: &super::Features| f.points.iter().filter(|p| p.x >= (w / 2) as f64).count();
+        let (a, b) = (occupied(&plain), occupied(&spread));
+        let (ra, rb) = (right(&plain), right(&spread));
+        assert!(
+            b >= a + 25 && ra < 5 && rb >= 20,
+            "cells with points: plain {a}, spread {b} of 192; right half {ra} and {rb}"
+        );
     }
 }

@@ -142,6 +142,11 @@ pub struct PipelineConfig {
     pub max_features: usize,
     /// Shrink frames finer than the template to its ground resolution before detection.
     pub match_resolution: bool,
+    /// Columns and rows of the grid the frame's ORB points are spread over
+    /// (each cell's strongest in turn); `[1, 1]` keeps the strongest of the
+    /// whole frame (scenario key `feature_grid`).
+    #[serde(default = "default_feature_grid")]
+    pub feature_grid: [usize; 2],
     /// Pixel noise assumed by the gate and the bearing noise, px.
     pub pixel_sigma: f64,
     /// Map landmark errors, m.
@@ -282,6 +287,15 @@ impl MavlinkConfig {
     }
 }
 
+/// The default `feature_grid`: cells of 40 px on a 640x480 frame, about a
+/// dozen points each at the default budget. Spread points pin the attitude
+/// and so the centre: on the Sentinel-2 route they take the fixes'
+/// horizontal error from 24.1 to 17.7 m RMS (median 14.9 to 10.0 m) at the
+/// same 2500 points (`cargo bench -p lodestar-bench --bench fix_study`).
+pub fn default_feature_grid() -> [usize; 2] {
+    [16, 12]
+}
+
 /// The default `min_height_agl`, m: a fixed-wing UAV's usual floor over
 /// terrain, and a footprint of about 100 m across for the default camera.
 pub fn default_min_height_agl() -> f64 {
@@ -391,6 +405,10 @@ impl PipelineConfig {
         within("camera.attitude_sigma", c.attitude_sigma, 0.0, 0.5, "rad")?;
         if self.max_features == 0 {
             bail!("max_features must be at least 1");
+        }
+        let [columns, rows] = self.feature_grid;
+        if !(1..=64).contains(&columns) || !(1..=64).contains(&rows) {
+            bail!("feature_grid = [{columns}, {rows}]: columns and rows must be within 1..=64");
         }
         if self.max_bearings == 0 || self.max_bearings > lodestar_messages::MAX_BEARINGS {
             bail!(
