@@ -3,6 +3,7 @@
 
 pub mod bootstrap;
 pub mod evaluator;
+pub mod foxglove;
 pub mod preflight;
 pub mod replay;
 pub mod report;

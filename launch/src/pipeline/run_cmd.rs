@@ -73,16 +73,23 @@ pub struct RunArgs {
     /// tick rate) and exit without flying: 0 when it passes, 1 when not.
     #[arg(long)]
     pub check: bool,
+    /// Serve the flight live to Foxglove (WebSocket) on HOST:PORT, by default 127.0.0.1:8765.
+    #[arg(long, value_name = "HOST:PORT", num_args = 0..=1, default_missing_value = "")]
+    pub foxglove: Option<String>,
+    /// Record the flight's Foxglove channels into this MCAP file (zstd chunks).
+    #[arg(long, value_name = "FILE.mcap")]
+    pub record: Option<PathBuf>,
 }
 
 fn parse_at(text: &str) -> Result<(String, u64), String> {
     let (stage, tick) = text
         .split_once('@')
         .ok_or_else(|| format!("'{text}': expected STAGE@TICK"))?;
-    if !STAGES.contains(&stage) {
+    if !STAGES.contains(&stage) && !supervisor::OPTIONAL_STAGES.contains(&stage) {
         return Err(format!(
-            "'{stage}': not a stage (one of {})",
-            STAGES.join(", ")
+            "'{stage}': not a stage (one of {}, {})",
+            STAGES.join(", "),
+            supervisor::OPTIONAL_STAGES.join(", ")
         ));
     }
     let tick = tick
@@ -187,6 +194,11 @@ pub(crate) fn prepare(args: &RunArgs) -> Result<PipelineConfig> {
         );
     }
     config.seed = args.seed;
+    super::foxglove::apply(
+        args.foxglove.as_deref(),
+        args.record.as_deref(),
+        &mut config,
+    )?;
     config.out =
         std::path::absolute(&args.out).with_context(|| format!("--out {}", args.out.display()))?;
     if let Some(d) = args.duration {
@@ -266,6 +278,17 @@ struct Subscriptions {
 
 pub(crate) fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> {
     check_not_running(&config.run)?;
+    let supervised = supervisor::supervised_stages(config);
+    for (flag, (stage, _)) in args
+        .swap_at
+        .iter()
+        .map(|a| ("--swap-at", a))
+        .chain(args.kill_at.iter().map(|a| ("--kill-at", a)))
+    {
+        if !supervised.contains(&stage.as_str()) {
+            bail!("{flag} {stage}: {stage} does not run in this flight (the foxglove bridge runs with --foxglove or --record)");
+        }
+    }
     let bus = Bus::new(&config.run, "launcher", std::process::id())?;
     let (cleaned, failed) = bus.clean_up_dead_nodes();
     if cleaned + failed > 0 {
@@ -302,7 +325,7 @@ pub(crate) fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> 
         handovers: BTreeMap::new(),
         reply: bus.output(Topic::LauncherReply)?,
     };
-    for s in STAGES {
+    for s in supervised.iter().copied() {
         ports
             .requests
             .insert(s.into(), bus.output(Topic::Requests(s.into()))?);
@@ -384,7 +407,7 @@ pub(crate) fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> 
     let started = now_ns();
     // How long each stage took to come up: a successor may take as long.
     let mut startup_ns: BTreeMap<String, u64> = BTreeMap::new();
-    for stage in STAGES.iter().rev() {
+    for stage in supervised.iter().rev() {
         let spawned = now_ns();
         let binary = supervisor::default_binary(stage)?;
         let p = supervisor::spawn(
@@ -472,7 +495,7 @@ pub(crate) fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> 
         for req in subs.launcher.drain(&mut metrics) {
             let stage = unpadded(&req.stage);
             let binary = unpadded(&req.binary);
-            if !STAGES.contains(&stage.as_str()) || finished_at.is_some() {
+            if !supervised.contains(&stage.as_str()) || finished_at.is_some() {
                 let mut answer = req;
                 answer.result = 1;
                 let _ = ports.reply.send(answer);
@@ -798,6 +821,10 @@ pub(crate) fn launch(args: &RunArgs, config: &PipelineConfig) -> Result<String> 
     result?;
     let wall_s = (now_ns() - flight_start) as f64 / 1e9;
     let mut report = report::build(config, &args.cores, &trace, &events, wall_s)?;
+    if let Some(r) = super::foxglove::recording(config, trace.last_estimate.map(|e| e.stamp.tick))?
+    {
+        report["recording"] = r;
+    }
     report["stalled"] = match &stalled {
         Some((s, message)) => serde_json::json!({
             "stage": s.stage, "tick": s.tick, "missing": s.missing,
@@ -871,6 +898,8 @@ fn recovery_handover(
             trace.last_fix_tick.unwrap_or(none),
             prior_to_state(trace.last_estimate.as_ref()),
         ),
+        // The bridge keeps no state a successor needs: it records what comes.
+        super::foxglove::STAGE => (none, Vec::new()),
         "pkf" => match trace.last_estimate {
             Some(e) => {
                 let mut s = estimate_to_state(&e);

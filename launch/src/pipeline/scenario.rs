@@ -66,6 +66,8 @@ pub struct ScenarioFile {
     pub map_build: Option<super::bootstrap::MapBuild>,
     /// Replay the recorded flight in this dataset folder (README, "Recorded flights").
     pub replay: Option<PathBuf>,
+    /// The Foxglove bridge: live server and/or MCAP recording (`[foxglove]`).
+    pub foxglove: Option<lodestar_stage::FoxgloveConfig>,
 }
 
 impl ScenarioFile {
@@ -121,6 +123,7 @@ pub fn default_config() -> PipelineConfig {
         out: "out/run".into(),
         replay: None,
         record: None,
+        foxglove: None,
     }
 }
 
@@ -162,6 +165,7 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
         camera,
         min_height_agl
     );
+    c.foxglove = f.foxglove;
     c.validate()
         .with_context(|| format!("scenario {}", path.display()))?;
     let reference = c

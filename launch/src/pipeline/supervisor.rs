@@ -11,6 +11,20 @@ use anyhow::{Context, Result};
 /// The five stages, in pipeline order.
 pub const STAGES: [&str; 5] = ["source", "features", "ransac", "pkf", "control"];
 
+/// Processes beside the stages that a run may add (never waited on; supervised,
+/// swapped and restarted like the stages).
+pub const OPTIONAL_STAGES: [&str; 1] = [super::foxglove::STAGE];
+
+/// Every process the launcher supervises in this run: the five stages, then
+/// the optional ones the config asks for.
+pub fn supervised_stages(config: &lodestar_stage::PipelineConfig) -> Vec<&'static str> {
+    let mut v = STAGES.to_vec();
+    if config.foxglove.is_some() {
+        v.push(super::foxglove::STAGE);
+    }
+    v
+}
+
 /// One running stage process.
 pub struct StageProcess {
     /// Instance number.

@@ -33,11 +33,14 @@ pub struct SwapArgs {
 
 /// Runs the command; prints the launcher's answer as JSON.
 pub fn run(args: &SwapArgs) -> Result<()> {
-    if !STAGES.contains(&args.stage.as_str()) {
+    if !STAGES.contains(&args.stage.as_str())
+        && !super::supervisor::OPTIONAL_STAGES.contains(&args.stage.as_str())
+    {
         bail!(
-            "'{}' is not a stage (one of {})",
+            "'{}' is not a stage (one of {}, {})",
             args.stage,
-            STAGES.join(", ")
+            STAGES.join(", "),
+            super::supervisor::OPTIONAL_STAGES.join(", ")
         );
     }
     let binary = match &args.binary {

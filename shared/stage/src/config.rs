@@ -173,6 +173,70 @@ pub struct PipelineConfig {
     /// `lodestar record`: the source also writes the flight into this dataset folder.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub record: Option<PathBuf>,
+    /// The Foxglove bridge (`lodestar run --foxglove`, `--record`; scenario
+    /// table `[foxglove]`): absent, no bridge runs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub foxglove: Option<FoxgloveConfig>,
+}
+
+/// The Foxglove bridge's settings: a live WebSocket server, an MCAP
+/// recording, or both (scenario table `[foxglove]`; fields left out keep
+/// their defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FoxgloveConfig {
+    /// Serve the Foxglove WebSocket protocol on this `HOST:PORT` (none: no server).
+    pub address: Option<String>,
+    /// Camera frames a second sent to Foxglove (the rest are skipped), Hz.
+    pub image_rate_hz: f64,
+    /// Record every channel into this MCAP file (none: no recording); a
+    /// restarted bridge writes `FILE.N.mcap` beside it (N its instance).
+    pub record: Option<PathBuf>,
+}
+
+/// The Foxglove server's address when `--foxglove` names none.
+pub const DEFAULT_FOXGLOVE_ADDRESS: &str = "127.0.0.1:8765";
+
+impl Default for FoxgloveConfig {
+    fn default() -> Self {
+        Self {
+            address: None,
+            image_rate_hz: 2.0,
+            record: None,
+        }
+    }
+}
+
+impl FoxgloveConfig {
+    /// Checks the fields; errors name them as the scenario file spells them.
+    pub fn validate(&self, dt: f64) -> Result<()> {
+        if self.address.is_none() && self.record.is_none() {
+            bail!("foxglove: set address (a live server) or record (an MCAP file), or both");
+        }
+        if let Some(a) = &self.address {
+            a.parse::<std::net::SocketAddr>().map_err(|e| {
+                anyhow::anyhow!(
+                    "foxglove.address '{a}': expected HOST:PORT with an IP address ({e})"
+                )
+            })?;
+        }
+        // At most one image a tick: there is no more than one frame a tick.
+        positive("foxglove.image_rate_hz", self.image_rate_hz, 1.0 / dt, "Hz")?;
+        if let Some(r) = &self.record {
+            if r.extension().is_none_or(|e| e != "mcap") {
+                bail!(
+                    "foxglove.record '{}': the recording's name must end in .mcap",
+                    r.display()
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Ticks between two images sent: the rate rounded to a whole number of ticks.
+    pub fn image_every_ticks(&self, dt: f64) -> u64 {
+        ((1.0 / (self.image_rate_hz * dt)).round() as u64).max(1)
+    }
 }
 
 /// The default `min_height_agl`, m: a fixed-wing UAV's usual floor over
@@ -308,6 +372,9 @@ impl PipelineConfig {
             positive(&format!("landmark_sigma[{i}]"), *s, 1e4, "m")?;
         }
         within("min_height_agl", self.min_height_agl, 0.0, 1e5, "m")?;
+        if let Some(f) = &self.foxglove {
+            f.validate(self.dt)?;
+        }
         if !(1..=MAX_RENDER_THREADS).contains(&self.render_threads) {
             bail!(
                 "render_threads = {}: must be within 1..={MAX_RENDER_THREADS}",

@@ -90,6 +90,9 @@ pub trait Stage {
     fn extra(&self) -> serde_json::Value {
         serde_json::Value::Null
     }
+    /// Called once when the loop ends, before the final record is written:
+    /// a stage that owns files or threads closes them here.
+    fn finish(&mut self) {}
 }
 
 /// A stage process's node, ports and recording.
@@ -146,6 +149,11 @@ impl Harness {
     /// The pipeline config.
     pub fn config(&self) -> &PipelineConfig {
         &self.config
+    }
+
+    /// True when this instance starts in standby (a successor waiting to take over).
+    pub fn standby(&self) -> bool {
+        self.standby
     }
 
     /// Wakes the loop whenever `topic` gets a sample.
@@ -286,6 +294,7 @@ impl Harness {
         };
         drop(guards);
         drop(writer); // its last periodic record, before the final one
+        stage.finish();
         metrics.record(stage.extra()).write(&dir)?;
         let _ = stats.send(metrics.snapshot(Role::Leaving));
         outcome

@@ -15,7 +15,7 @@ pub mod window;
 
 pub use bus::{Bus, FrameInput, FrameOutput, Input, Output, Topic};
 pub use clock::now_ns;
-pub use config::{CameraConfig, Mode, PipelineConfig, ReplayConfig};
+pub use config::{CameraConfig, FoxgloveConfig, Mode, PipelineConfig, ReplayConfig};
 pub use harness::{main_of, Context, Flow, Harness, Stage, StageArgs};
 pub use metrics::{Metrics, StageRecord};
 pub use sequence::FrameSequence;
