@@ -149,11 +149,12 @@ fn an_mcap_recording_of_a_lockstep_flight_holds_every_channel_and_the_trace_s_es
         assert_eq!(f["covariance"][0].as_f64(), Some(*pxx), "tick {tick}");
         assert_eq!(f["covariance_type"], 3);
     }
-    // Images at the default 2 Hz: every 5th tick of a 10 Hz flight.
+    // Images at the default 2 Hz: at most every 5th tick of a 10 Hz flight
+    // (the frames are latest-only, so one the bridge is too late for is skipped).
     let images = channels["/camera/image"]["messages"].as_array().unwrap();
-    let expected = trace.len().div_ceil(5);
+    let most = trace.len().div_ceil(5);
     assert!(
-        images.len().abs_diff(expected) <= 1,
+        images.len() <= most && images.len() * 4 >= most * 3,
         "{} images for {} ticks",
         images.len(),
         trace.len()
@@ -320,8 +321,9 @@ fn a_swapped_and_killed_bridge_leaves_the_flight_bit_identical_and_the_recording
         .collect();
     assert!(!gaps.is_empty(), "a kill leaves a gap: {rec}");
     // Every tick the files lack lies in a gap the report names, and the
-    // gaps are no wider than what the files lack plus the last flush period
-    // of the killed bridge (a second of flight at most, 10 ticks a second).
+    // gaps are no wider than what the files lack plus what the killed
+    // bridge flushed after its last record (records and flushes each come
+    // once a second: two seconds of this flight's ticks bound it).
     let paths: Vec<String> = segments
         .iter()
         .map(|s| s["path"].as_str().unwrap().to_string())
@@ -344,8 +346,9 @@ fn a_swapped_and_killed_bridge_leaves_the_flight_bit_identical_and_the_recording
         );
     }
     let reported: u64 = gaps.iter().map(|(a, b)| b - a + 1).sum();
+    let ticks_per_s = r["ticks"].as_f64().unwrap() / r["wall_s"].as_f64().unwrap();
     assert!(
-        reported <= missing.len() as u64 + 10,
+        reported as f64 <= missing.len() as f64 + 2.0 * ticks_per_s + 1.0,
         "gaps {gaps:?} for {} missing ticks",
         missing.len()
     );

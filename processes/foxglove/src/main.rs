@@ -222,7 +222,7 @@ impl Stage for Bridge {
             self.served.estimate = Some(tick);
             if let Some(t) = self.recent_truth.iter().find(|t| t.stamp.tick == tick) {
                 let value = convert::accuracy(tick, &t.state, &e.x, &e.p);
-                outlet.offer(Item::Accuracy(tick, e.stamp.capture_ns, value));
+                outlet.offer(Item::Accuracy(e.stamp.capture_ns, value));
             }
             outlet.offer(Item::Estimate(e));
             ctx.metrics.served(tick, start, e.stamp.capture_ns);

@@ -76,8 +76,8 @@ pub enum Item {
     Fix(Box<Fix>, Vec<CorrespondenceMsg>, [f64; 4]),
     /// The true state and the reference.
     Truth(Truth),
-    /// The estimate's error against the truth at one tick (a JSON message).
-    Accuracy(u64, u64, serde_json::Value),
+    /// The estimate's error against the truth at one tick (a JSON message), at its capture time.
+    Accuracy(u64, serde_json::Value),
     /// The latest stats of every stage process.
     Stats(u64, Vec<StageStats>),
 }
@@ -521,7 +521,7 @@ impl Sinks {
                     self.count(REFERENCE_LOCATION);
                 }
             }
-            Item::Accuracy(_, capture_ns, value) => {
+            Item::Accuracy(capture_ns, value) => {
                 let bytes = value.to_string().into_bytes();
                 self.channels.accuracy.log_with_meta(
                     &bytes,
@@ -570,7 +570,7 @@ impl Sinks {
             }
         }
         if let Some(server) = self.server.take() {
-            server.stop();
+            server.stop().wait_blocking();
         }
         let closed = self
             .mcap
