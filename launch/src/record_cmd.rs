@@ -72,6 +72,8 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         stall_timeout: 10.0,
         build_missing: true,
         check: false,
+        foxglove: None,
+        record: None,
     };
     let mut config = prepare(&run_args)?;
     if config.replay.is_some() {
