@@ -1,21 +1,21 @@
 #!/usr/bin/env bash
-# Makes the tests' Python venv once: TARGET/pyvenv with tests/python/requirements.txt
-# (exact pins) installed, and prints its python. Idempotent: a stamp holding the
-# requirements' checksum says it is done; an flock keeps parallel tests from
-# building it twice. Usage: tests/python/venv.sh TARGET_DIR
+# Makes the tests' Python venv once: target/pyvenv with tests/python/requirements.txt
+# installed. Idempotent: a venv whose recorded requirements match is reused. Prints the
+# venv's python on its last line of stdout. Concurrent callers wait on a lock.
 set -euo pipefail
-target=${1:?usage: venv.sh TARGET_DIR}
-here=$(cd "$(dirname "$0")" && pwd)
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+repo="$(cd "$here/../.." && pwd)"
+venv="${LODESTAR_PYVENV:-$repo/target/pyvenv}"
 req="$here/requirements.txt"
-venv="$target/pyvenv"
-mkdir -p "$target"
-exec 9>"$target/pyvenv.lock"
+mkdir -p "$(dirname "$venv")"
+exec 9>"$venv.lock"
 flock 9
-sum=$(sha256sum "$req" | cut -d' ' -f1)
-if [ "$(cat "$venv/.requirements.sha256" 2>/dev/null || true)" != "$sum" ]; then
-    rm -rf "$venv"
-    python3 -m venv "$venv" >&2
-    "$venv/bin/pip" install --quiet --disable-pip-version-check -r "$req" >&2
-    echo "$sum" >"$venv/.requirements.sha256"
+if [ -x "$venv/bin/python" ] && cmp -s "$req" "$venv/requirements.installed"; then
+    echo "$venv/bin/python"
+    exit 0
 fi
+rm -rf "$venv"
+python3 -m venv "$venv" >&2
+"$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r "$req" >&2
+cp "$req" "$venv/requirements.installed"
 echo "$venv/bin/python"

@@ -11,7 +11,7 @@ use std::process::{Command, Stdio};
 use lodestar_tests::flight::{
     default_scenario, estimates, report, run_command, run_name, scratch, succeed,
 };
-use lodestar_tests::{binary, lodestar};
+use lodestar_tests::lodestar;
 use serde_json::Value;
 
 /// The channels of a recording: topic, schema, message encoding.
@@ -29,25 +29,10 @@ const CHANNELS: [(&str, &str, &str); 11] = [
     ("/stats", "lodestar.StageLatency", "json"),
 ];
 
-/// The tests' Python (tests/python/venv.sh makes the pinned venv once).
+/// The venv's python, made on first use (`tests/python/venv.sh`).
 fn python() -> PathBuf {
-    let target = binary("lodestar")
-        .parent()
-        .and_then(Path::parent)
-        .expect("target/")
-        .to_path_buf();
-    let script = python_dir().join("venv.sh");
-    let out = Command::new("bash")
-        .arg(&script)
-        .arg(&target)
-        .output()
-        .expect("bash runs venv.sh");
-    assert!(
-        out.status.success(),
-        "tests/python/venv.sh failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    PathBuf::from(String::from_utf8(out.stdout).unwrap().trim())
+    lodestar_bench::pyvenv::venv_python()
+        .unwrap_or_else(|e| panic!("tests/python/venv.sh failed:\n{e}"))
 }
 
 fn python_dir() -> PathBuf {
@@ -198,7 +183,7 @@ fn a_websocket_client_receives_decodable_estimates_and_images_during_a_flight() 
     let port = free_port();
     let address = format!("127.0.0.1:{port}");
     // Paced lockstep: the same flight at the tick rate, long enough to connect.
-    let mut child = run_command(
+    let child = run_command(
         &scenario,
         &out,
         &run_name("fox-ws"),

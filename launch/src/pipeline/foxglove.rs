@@ -1,6 +1,8 @@
 //! The launcher's side of the Foxglove bridge (`processes/foxglove`):
-//! `--foxglove [HOST:PORT]` and `--record FILE.mcap` into the pipeline
-//! config, and the report's `recording` section.
+//! `--foxglove [HOST:PORT]`, `--record FILE.mcap` and the scenario's
+//! `[foxglove]` table into the pipeline config, the bridge's block of
+//! `report.json` (`bridges.foxglove`) and the report's `recording` section.
+//! A restarted bridge needs no state: it records what comes.
 //!
 //! A recording is one MCAP file per bridge instance: the first writes
 //! `FILE.mcap`, a successor (after a swap, or a restart after the bridge
@@ -12,42 +14,101 @@
 //! (the file may have up to a second more) and its file has no summary
 //! (`complete: false`): readers read it record by record to its end.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use lodestar_stage::config::DEFAULT_FOXGLOVE_ADDRESS;
 use lodestar_stage::{FoxgloveConfig, PipelineConfig};
 use serde_json::{json, Value};
 
-/// The bridge's stage name (its binary is `lodestar-foxglove`).
+use super::report::MergedStage;
+use super::run_cmd::RunArgs;
+
+/// The bridge's process name (its binary is `lodestar-foxglove`).
 pub const STAGE: &str = "foxglove";
 
-/// Puts the flags into the config: `--foxglove` (with no address: the
-/// default one) and `--record` override the scenario's `[foxglove]` table.
-pub fn apply(
-    foxglove: Option<&str>,
-    record: Option<&Path>,
-    config: &mut PipelineConfig,
-) -> Result<()> {
-    if foxglove.is_none() && record.is_none() {
-        return Ok(());
+/// Fills in `config.foxglove` from `--foxglove [HOST:PORT]` (with no
+/// address: the default one) and `--record FILE.mcap`, over the scenario's
+/// `[foxglove]` table (whose other keys stay), makes the recording's path
+/// absolute and checks it, naming the field; refuses `--swap-at foxglove@T`
+/// and `--kill-at foxglove@T` without a bridge.
+pub fn apply(config: &mut PipelineConfig, args: &RunArgs) -> Result<()> {
+    if args.foxglove.is_some() || args.record.is_some() {
+        let f = config.foxglove.get_or_insert_with(FoxgloveConfig::default);
+        if let Some(a) = &args.foxglove {
+            f.address = Some(if a.is_empty() {
+                DEFAULT_FOXGLOVE_ADDRESS.into()
+            } else {
+                a.clone()
+            });
+        }
+        if let Some(r) = &args.record {
+            f.record = Some(r.clone());
+        }
     }
-    let f = config.foxglove.get_or_insert_with(FoxgloveConfig::default);
-    if let Some(a) = foxglove {
-        f.address = Some(if a.is_empty() {
-            DEFAULT_FOXGLOVE_ADDRESS.into()
-        } else {
-            a.into()
-        });
-    }
-    if let Some(r) = record {
-        f.record = Some(r.to_path_buf());
-    }
-    if let Some(r) = &f.record {
-        f.record =
-            Some(std::path::absolute(r).with_context(|| format!("--record {}", r.display()))?);
+    match config.foxglove.as_mut() {
+        Some(f) => {
+            if let Some(r) = &f.record {
+                let path = std::path::absolute(r)
+                    .with_context(|| format!("foxglove.record {}", r.display()))?;
+                f.record = Some(path);
+            }
+            f.validate(config.dt)?;
+        }
+        None => {
+            let flag = args
+                .swap_at
+                .iter()
+                .map(|a| ("--swap-at", a))
+                .chain(args.kill_at.iter().map(|a| ("--kill-at", a)))
+                .find(|(_, (stage, _))| stage == STAGE);
+            if let Some((flag, (_, tick))) = flag {
+                bail!("{flag} foxglove@{tick}: no Foxglove bridge runs (give --foxglove, --record FILE.mcap or a [foxglove] table)");
+            }
+        }
     }
     Ok(())
+}
+
+/// The bridge's block of `report.json` (`bridges.foxglove`) over all its
+/// instances: estimates served, their service time (receipt to handed to
+/// the sinks' worker) and age since capture, the WebSocket address and
+/// port, messages logged per topic and items dropped per kind (the worker
+/// was behind) summed, and the last error.
+pub fn report(m: &MergedStage) -> Value {
+    let extras = || m.records.iter().map(|r| &r.extra);
+    let last_error = extras()
+        .filter_map(|e| e.get("error").and_then(Value::as_str))
+        .rfind(|e| !e.is_empty())
+        .unwrap_or("");
+    let port = extras()
+        .filter_map(|e| e["websocket"]["port"].as_u64())
+        .next_back();
+    json!({
+        "count": m.records.iter().map(|r| r.count).sum::<u64>(),
+        "service": super::report::percentiles(&m.service),
+        "age_since_capture": super::report::percentiles(&m.since_capture),
+        "deadline_misses": m.records.iter().map(|r| r.deadline_misses).sum::<u64>(),
+        "rejected_inputs": m.records.iter().map(|r| r.rejected_inputs).sum::<u64>(),
+        "websocket": {
+            "address": extras().find_map(|e| e["websocket"]["address"].as_str()),
+            "port": port,
+        },
+        "logged": sum_counts(extras().map(|e| &e["logged"])),
+        "dropped": sum_counts(extras().map(|e| &e["dropped"])),
+        "last_error": last_error,
+        "instances": m.records.len(),
+    })
+}
+
+/// Per-key sums of JSON objects of counts (`{"/estimate/pose": 12, ...}`).
+fn sum_counts<'a>(objects: impl Iterator<Item = &'a Value>) -> serde_json::Map<String, Value> {
+    let mut totals = serde_json::Map::new();
+    for (k, v) in objects.filter_map(Value::as_object).flatten() {
+        let n = totals.get(k).and_then(Value::as_u64).unwrap_or(0) + v.as_u64().unwrap_or(0);
+        totals.insert(k.clone(), json!(n));
+    }
+    totals
 }
 
 /// One bridge instance's segment, as its stage record tells.
@@ -58,19 +119,21 @@ struct Segment {
     first_tick: Option<u64>,
     last_tick: Option<u64>,
     complete: bool,
-    messages: serde_json::Map<String, Value>,
+    /// Messages per topic (a JSON object of counts).
+    messages: Value,
 }
 
 /// The report's `recording`: `{path, segments, gaps, messages}` (messages
-/// per topic summed over the segments); `None` without `--record`.
-/// `last_tick` is the last estimate tick of the flight.
-pub fn recording(config: &PipelineConfig, last_tick: Option<u64>) -> Result<Option<Value>> {
-    let Some(path) = config.foxglove.as_ref().and_then(|f| f.record.clone()) else {
-        return Ok(None);
-    };
-    let merged = super::report::merge(&config.stages_dir())?;
-    let mut segments: Vec<Segment> = merged
-        .get(STAGE)
+/// per topic summed over the segments); `None` without a recording.
+/// `bridge` is the bridge's merged records, `last_tick` the last estimate
+/// tick of the flight.
+pub fn recording(
+    config: &PipelineConfig,
+    bridge: Option<&MergedStage>,
+    last_tick: Option<u64>,
+) -> Option<Value> {
+    let path = config.foxglove.as_ref()?.record.clone()?;
+    let mut segments: Vec<Segment> = bridge
         .map(|m| {
             m.records
                 .iter()
@@ -83,25 +146,15 @@ pub fn recording(config: &PipelineConfig, last_tick: Option<u64>) -> Result<Opti
                         first_tick: tick("first_tick"),
                         last_tick: tick("last_tick"),
                         complete: rec.get("complete").and_then(Value::as_bool) == Some(true),
-                        messages: rec
-                            .get("messages")
-                            .and_then(Value::as_object)
-                            .cloned()
-                            .unwrap_or_default(),
+                        messages: rec.get("messages").cloned().unwrap_or(Value::Null),
                     })
                 })
                 .collect()
         })
         .unwrap_or_default();
     segments.sort_by_key(|s| (s.first_tick.unwrap_or(u64::MAX), s.instance));
-    let mut totals = serde_json::Map::new();
-    for s in &segments {
-        for (k, v) in &s.messages {
-            let n = totals.get(k).and_then(Value::as_u64).unwrap_or(0) + v.as_u64().unwrap_or(0);
-            totals.insert(k.clone(), json!(n));
-        }
-    }
-    Ok(Some(json!({
+    let totals = sum_counts(segments.iter().map(|s| &s.messages));
+    Some(json!({
         "path": path.display().to_string(),
         "segments": segments.iter().map(|s| json!({
             "path": s.path.display().to_string(),
@@ -113,7 +166,7 @@ pub fn recording(config: &PipelineConfig, last_tick: Option<u64>) -> Result<Opti
         })).collect::<Vec<_>>(),
         "gaps": gaps(&segments, last_tick),
         "messages": totals,
-    })))
+    }))
 }
 
 /// Tick ranges `{from_tick, to_tick}` (inclusive) of the flight's estimates
@@ -151,7 +204,7 @@ mod tests {
             first_tick: Some(first),
             last_tick: Some(last),
             complete: true,
-            messages: Default::default(),
+            messages: Value::Null,
         }
     }
 

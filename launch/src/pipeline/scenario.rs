@@ -66,7 +66,11 @@ pub struct ScenarioFile {
     pub map_build: Option<super::bootstrap::MapBuild>,
     /// Replay the recorded flight in this dataset folder (README, "Recorded flights").
     pub replay: Option<PathBuf>,
-    /// The Foxglove bridge: live server and/or MCAP recording (`[foxglove]`).
+    /// The MAVLink bridge (README, "MAVLink"): `address`, `messages`,
+    /// `system_id`, `component_id`, `fix_timeout_s`, `rate_hz`, `queue`.
+    pub mavlink: Option<lodestar_stage::MavlinkConfig>,
+    /// The Foxglove bridge (README, "Foxglove"): `address`, `image_rate_hz`,
+    /// `record`.
     pub foxglove: Option<lodestar_stage::FoxgloveConfig>,
 }
 
@@ -123,6 +127,7 @@ pub fn default_config() -> PipelineConfig {
         out: "out/run".into(),
         replay: None,
         record: None,
+        mavlink: None,
         foxglove: None,
     }
 }
@@ -165,9 +170,12 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
         camera,
         min_height_agl
     );
-    c.foxglove = f.foxglove;
     c.validate()
         .with_context(|| format!("scenario {}", path.display()))?;
+    // Checked by the caller once `--mavlink ADDR`, `--foxglove`, `--record`
+    // have filled them in.
+    c.mavlink = f.mavlink;
+    c.foxglove = f.foxglove;
     let reference = c
         .reference()
         .with_context(|| format!("scenario {}", path.display()))?;

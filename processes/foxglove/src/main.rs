@@ -271,6 +271,7 @@ impl Stage for Bridge {
                 "address": self.settings.address,
                 "port": progress.as_ref().and_then(|p| p.port),
             },
+            "logged": progress.as_ref().map(|p| p.messages.clone()),
             "dropped": progress.as_ref().map(|p| p.dropped.clone()),
             "error": progress.as_ref().and_then(|p| p.error.clone()),
         })

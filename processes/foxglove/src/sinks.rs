@@ -13,7 +13,7 @@
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
@@ -315,22 +315,6 @@ struct Sinks {
     last_tick: Option<u64>,
 }
 
-/// The world's geo frame from its `world.json` (without loading its rasters).
-fn geo_frame(world: &Path) -> Result<GeoFrame> {
-    let path = world.join("world.json");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("cannot read {}", path.display()))?;
-    let manifest: lodestar_world::WorldManifest =
-        serde_json::from_str(&text).with_context(|| format!("{} is malformed", path.display()))?;
-    let frame = if manifest.crs.is_empty() {
-        // An older world without "crs": its height model's CRS (World::load finds it).
-        lodestar_world::World::load(world)?.geo_frame()
-    } else {
-        GeoFrame::new(&manifest.crs, manifest.local_origin)
-    };
-    frame.with_context(|| format!("{}: crs", path.display()))
-}
-
 fn parse_address(address: &str) -> Result<(String, u16)> {
     let addr: std::net::SocketAddr = address
         .parse()
@@ -340,7 +324,7 @@ fn parse_address(address: &str) -> Result<(String, u16)> {
 
 impl Sinks {
     fn open(s: &SinkSettings) -> Result<Self> {
-        let geo = geo_frame(&s.world)?;
+        let geo = lodestar_world::World::geo_frame_of(&s.world)?;
         let ctx = Context::new();
         let channels = Channels::new(&ctx)?;
         let mcap = match &s.record {

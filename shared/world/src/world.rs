@@ -54,6 +54,14 @@ pub enum WorldError {
         /// The other.
         b: PathBuf,
     },
+    /// The manifest's CRS is not one GDAL understands.
+    #[error("world manifest {path}: its crs")]
+    Crs {
+        /// The manifest path.
+        path: PathBuf,
+        /// GDAL's complaint.
+        source: crate::geo::GeoError,
+    },
     /// The rasters do not cover the same ground.
     #[error("extents do not match: {reason}")]
     ExtentMismatch {
@@ -131,6 +139,22 @@ impl World {
         crate::geo::GeoFrame::new(&self.manifest.crs, self.manifest.local_origin)
     }
 
+    /// The geo frame of the world in `dir` from its `world.json` alone,
+    /// without reading the rasters (what a bridge needs to report lat/lon);
+    /// an older manifest without `crs` takes the height model's on a full
+    /// load.
+    pub fn geo_frame_of(dir: &Path) -> Result<crate::geo::GeoFrame, WorldError> {
+        let path = dir.join("world.json");
+        let manifest = read_manifest(&path)?;
+        if manifest.crs.is_empty() {
+            return Self::load(dir)?
+                .geo_frame()
+                .map_err(|source| WorldError::Crs { path, source });
+        }
+        crate::geo::GeoFrame::new(&manifest.crs, manifest.local_origin)
+            .map_err(|source| WorldError::Crs { path, source })
+    }
+
     /// Lowest and highest terrain height, m.
     pub fn height_range(&self) -> (f64, f64) {
         self.dem
@@ -145,15 +169,7 @@ impl World {
     /// Loads `dir/world.json` and its rasters, checking that they agree.
     pub fn load(dir: &Path) -> Result<Self, WorldError> {
         let path = dir.join("world.json");
-        let text = std::fs::read_to_string(&path).map_err(|e| WorldError::Manifest {
-            path: path.clone(),
-            reason: e.to_string(),
-        })?;
-        let manifest: WorldManifest =
-            serde_json::from_str(&text).map_err(|e| WorldError::Manifest {
-                path: path.clone(),
-                reason: e.to_string(),
-            })?;
+        let manifest = read_manifest(&path)?;
         if manifest.version != 1 {
             return Err(WorldError::Manifest {
                 path,
@@ -189,7 +205,13 @@ impl World {
             template,
             camera,
         };
-        world.check_extents()?;
+        // Name the folder: the extents come from three files and world.json.
+        world.check_extents().map_err(|e| match e {
+            WorldError::ExtentMismatch { reason } => WorldError::ExtentMismatch {
+                reason: format!("{reason}, in {}", path.display()),
+            },
+            e => e,
+        })?;
         Ok(world)
     }
 
@@ -372,4 +394,14 @@ impl World {
             reason: e.to_string(),
         })
     }
+}
+
+/// Reads and parses a `world.json`.
+fn read_manifest(path: &Path) -> Result<WorldManifest, WorldError> {
+    let malformed = |reason: String| WorldError::Manifest {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| malformed(e.to_string()))?;
+    serde_json::from_str(&text).map_err(|e| malformed(e.to_string()))
 }
