@@ -43,18 +43,24 @@ def decoder(schema_name, schema_encoding, data, message_encoding):
     raise ValueError(f"unknown encodings {message_encoding}/{schema_encoding} of {schema_name}")
 
 
+def exact(v):
+    """A double as the shortest text that reads back to it (repr): the tests
+    compare estimates bit for bit, and a JSON reader may round numbers."""
+    return repr(float(v))
+
+
 def summary(topic, msg):
     """The figures the tests check, of one decoded message."""
     if topic.endswith("/pose"):
         p = msg.pose.position
-        return {"x": p.x, "y": p.y, "z": p.z, "frame_id": msg.frame_id}
+        return {"x": exact(p.x), "y": exact(p.y), "z": exact(p.z), "frame_id": msg.frame_id}
     if topic.endswith("/location"):
         meta = {kv.key: kv.value for kv in msg.metadata}
         return {
             "lat": msg.latitude,
             "lon": msg.longitude,
             "alt": msg.altitude,
-            "covariance": list(msg.position_covariance),
+            "covariance": [exact(c) for c in msg.position_covariance],
             "covariance_type": msg.position_covariance_type,
             "tick": int(meta["tick"]) if "tick" in meta else None,
         }

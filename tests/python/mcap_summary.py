@@ -1,6 +1,6 @@
 """Reads MCAP files with the `mcap` package and prints, as JSON, per file:
 every channel with its schema and encodings, its message count, whether its
-log times are monotonic, and every message decoded with the file's own
+log times are monotonic in the order the file holds them, and every message decoded with the file's own
 schema (summarised by foxglove_schemas.summary). A file that ends early (a
 killed recorder's) is read record by record up to where it stops.
 
@@ -21,7 +21,9 @@ def read(path):
     with open(path, "rb") as f:
         reader = NonSeekingReader(f, validate_crcs=True)
         try:
-            for schema, channel, message in reader.iter_messages():
+            # In file order: a stream cut short by a kill yields all it holds
+            # (log-time order would buffer to the end and yield nothing).
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
                 c = channels.setdefault(
                     channel.topic,
                     {

@@ -1,9 +1,10 @@
-"""A Foxglove WebSocket client (foxglove.websocket.v1) for the tests.
+"""A Foxglove WebSocket protocol client (ws-protocol v1) for the tests.
 
-Connects to URL (retrying until TIMEOUT seconds have passed), reads the
+Connects to URL (retrying until TIMEOUT seconds have passed), offering the
+subprotocol under both its names (SUBPROTOCOLS), reads the
 server's channel advertisements, subscribes to TOPICS, and collects COUNT
 messages of each, decoded with the schema each channel was advertised with.
-Prints, as JSON: per topic, the advertised schema name and encodings, the
+Prints, as JSON: the server's name and the subprotocol it chose, and per topic, the advertised schema name and encodings, the
 number of messages and their decoded summaries.
 
 Usage: python ws_client.py URL COUNT TIMEOUT TOPIC [TOPIC ...]
@@ -19,14 +20,17 @@ import websockets
 
 from foxglove_schemas import decoder, summary
 
-SUBPROTOCOL = "foxglove.websocket.v1"
+# The Foxglove SDK's server speaks the ws-protocol v1 message set under the
+# name foxglove.sdk.v1 (earlier servers: foxglove.websocket.v1); the client
+# offers both and reports which the server chose.
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 MESSAGE_DATA = 0x01
 
 
 async def connect(url, deadline):
     while True:
         try:
-            return await websockets.connect(url, subprotocols=[SUBPROTOCOL], max_size=None)
+            return await websockets.connect(url, subprotocols=SUBPROTOCOLS, max_size=None)
         except OSError:
             if time.monotonic() > deadline:
                 raise
@@ -36,7 +40,7 @@ async def connect(url, deadline):
 async def main(url, count, timeout, topics):
     deadline = time.monotonic() + timeout
     ws = await connect(url, deadline)
-    assert ws.subprotocol == SUBPROTOCOL, ws.subprotocol
+    assert ws.subprotocol in SUBPROTOCOLS, ws.subprotocol
     channels = {}  # topic -> advertised channel
     subs = {}  # subscription id -> topic
     decoders = {}
@@ -72,6 +76,7 @@ async def main(url, count, timeout, topics):
     await ws.close()
     out = {
         "server": server_info and server_info.get("name"),
+        "subprotocol": ws.subprotocol,
         "topics": {
             t: {
                 "schema_name": channels.get(t, {}).get("schemaName"),

@@ -1,6 +1,7 @@
 //! The Foxglove bridge (`lodestar run --foxglove`, `--record`), checked with
 //! Foxglove's own Python tools: the `mcap` package reads the recording, and a
-//! `websockets` client speaking foxglove.websocket.v1 subscribes during a
+//! `websockets` client speaking the Foxglove WebSocket protocol (foxglove.websocket.v1, which
+//! the SDK 0.30 server negotiates as `foxglove.sdk.v1`) subscribes during a
 //! flight; both decode every message with the schema the file or server
 //! published (tests/python/). The bridge must never change the flight.
 
@@ -75,6 +76,13 @@ fn trace_estimates(out: &Path) -> Vec<(u64, f64, f64, f64, f64)> {
         .collect()
 }
 
+/// A double the scripts print as its exact text (`foxglove_schemas.exact`).
+fn exact(v: &Value) -> f64 {
+    v.as_str()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("{v} is not a number's text"))
+}
+
 fn ticks_of(channel: &Value) -> Vec<u64> {
     channel["messages"]
         .as_array()
@@ -125,13 +133,13 @@ fn an_mcap_recording_of_a_lockstep_flight_holds_every_channel_and_the_trace_s_es
     );
     for ((tick, x, y, z, pxx), (p, f)) in trace.iter().zip(poses.iter().zip(fixes)) {
         assert_eq!(
-            (p["x"].as_f64(), p["y"].as_f64(), p["z"].as_f64()),
-            (Some(*x), Some(*y), Some(*z)),
+            (exact(&p["x"]), exact(&p["y"]), exact(&p["z"])),
+            (*x, *y, *z),
             "tick {tick}"
         );
         assert_eq!(p["frame_id"], "world");
         // The covariance rides along for the Map panel (type 3: known).
-        assert_eq!(f["covariance"][0].as_f64(), Some(*pxx), "tick {tick}");
+        assert_eq!(exact(&f["covariance"][0]), *pxx, "tick {tick}");
         assert_eq!(f["covariance_type"], 3);
     }
     // Images at the default 2 Hz: at most every 5th tick of a 10 Hz flight
@@ -208,6 +216,8 @@ fn a_websocket_client_receives_decodable_estimates_and_images_during_a_flight() 
     let o = child.wait_with_output().unwrap();
     succeed(o, "paced run with --foxglove");
     assert_eq!(got["server"], "lodestar");
+    // foxglove.websocket.v1's message set, as the SDK's server names it.
+    assert_eq!(got["subprotocol"], "foxglove.sdk.v1");
     let pose = &got["topics"]["/estimate/pose"];
     assert_eq!(pose["schema_name"], "foxglove.PoseInFrame");
     assert_eq!(pose["schema_encoding"], "protobuf");
@@ -216,9 +226,9 @@ fn a_websocket_client_receives_decodable_estimates_and_images_during_a_flight() 
     let trace = trace_estimates(&out);
     for m in pose["messages"].as_array().unwrap() {
         let p = (
-            m["x"].as_f64().unwrap(),
-            m["y"].as_f64().unwrap(),
-            m["z"].as_f64().unwrap(),
+            exact(&m["x"]),
+            exact(&m["y"]),
+            exact(&m["z"]),
         );
         assert!(
             trace.iter().any(|t| (t.1, t.2, t.3) == p),

@@ -65,7 +65,7 @@ pub struct RunArgs {
     /// table sets the rest.
     #[arg(long, value_name = "ADDR")]
     pub mavlink: Option<String>,
-    /// Serve the flight live to Foxglove (WebSocket, foxglove.websocket.v1)
+    /// Serve the flight live to Foxglove (the Foxglove WebSocket protocol)
     /// on HOST:PORT, by default 127.0.0.1:8765; the scenario's `[foxglove]`
     /// table sets the rest.
     #[arg(long, value_name = "HOST:PORT", num_args = 0..=1, default_missing_value = "")]
