@@ -225,11 +225,7 @@ fn a_websocket_client_receives_decodable_estimates_and_images_during_a_flight() 
     // The trace holds every estimate of the flight: the ones received are among them.
     let trace = trace_estimates(&out);
     for m in pose["messages"].as_array().unwrap() {
-        let p = (
-            exact(&m["x"]),
-            exact(&m["y"]),
-            exact(&m["z"]),
-        );
+        let p = (exact(&m["x"]), exact(&m["y"]), exact(&m["z"]));
         assert!(
             trace.iter().any(|t| (t.1, t.2, t.3) == p),
             "received estimate {p:?} is not in the trace"

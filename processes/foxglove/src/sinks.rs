@@ -371,7 +371,9 @@ impl Sinks {
                     }
                 };
                 let port = handle.port();
-                eprintln!("lodestar-foxglove: serving ws://{host}:{port} (subprotocol foxglove.sdk.v1)");
+                eprintln!(
+                    "lodestar-foxglove: serving ws://{host}:{port} (subprotocol foxglove.sdk.v1)"
+                );
                 (Some(handle), Some(port))
             }
             None => (None, None),
