@@ -224,7 +224,7 @@ impl Stage for Bridge {
                 let value = convert::accuracy(tick, &t.state, &e.x, &e.p);
                 outlet.offer(Item::Accuracy(e.stamp.capture_ns, value));
             }
-            outlet.offer(Item::Estimate(e));
+            outlet.offer(Item::Estimate(Box::new(e)));
             ctx.metrics.served(tick, start, e.stamp.capture_ns);
         }
         for s in self.stats.drain(ctx.metrics) {

@@ -71,7 +71,7 @@ pub enum Item {
         pixels: Vec<u8>,
     },
     /// A filter estimate.
-    Estimate(EstimateMsg),
+    Estimate(Box<EstimateMsg>),
     /// A fix with the frame's correspondences and the camera's intrinsics.
     Fix(Box<Fix>, Vec<CorrespondenceMsg>, [f64; 4]),
     /// The true state and the reference.
@@ -359,8 +359,8 @@ impl Sinks {
                         .start_blocking()
                     {
                         Ok(h) => break h,
-                        Err(e) if s.retry_bind && lodestar_stage::now_ns() < deadline => {
-                            let _ = e;
+                        // The predecessor still holds the port: it lets go as it leaves.
+                        Err(_) if s.retry_bind && lodestar_stage::now_ns() < deadline => {
                             std::thread::sleep(Duration::from_millis(50));
                         }
                         Err(e) => {
