@@ -74,6 +74,8 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         build_missing: true,
         check: false,
         mavlink: None,
+        foxglove: None,
+        record: None,
     };
     let mut config = prepare(&run_args)?;
     if config.replay.is_some() {

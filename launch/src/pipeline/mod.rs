@@ -5,12 +5,13 @@
 //! serve, finish), which hears the bus through the `recorder` and acts on the
 //! processes through the `supervisor` (one `process` each; `recovery` is the
 //! state a restarted stage is given) following the `schedule` of swaps and
-//! kills, with the `watchdog` against stalls (`mavlink`: the bridge's config,
-//! recovery state and report block); `report` and `plots` write what
+//! kills, with the `watchdog` against stalls (`mavlink`, `foxglove`: the bridges'
+//! config, recovery state and report blocks); `report` and `plots` write what
 //! the flight gave (the `evaluator`'s figures).
 
 pub mod bootstrap;
 pub mod evaluator;
+pub mod foxglove;
 pub mod launcher;
 pub mod mavlink;
 pub mod plots;

@@ -136,6 +136,12 @@ pub fn build(
     if let Some(m) = merged.get("mavlink") {
         bridges.insert("mavlink".into(), super::mavlink::report(m));
     }
+    let foxglove = merged.get(super::foxglove::STAGE);
+    if let Some(m) = foxglove {
+        bridges.insert(super::foxglove::STAGE.into(), super::foxglove::report(m));
+    }
+    let recording =
+        super::foxglove::recording(config, foxglove, trace.last_estimate.map(|e| e.stamp.tick));
     let e2e = merged.get("control").map(|m| &m.since_capture);
     let source_misses = stages["source"]["deadline_misses"].as_u64().unwrap_or(0);
     let end_to_end = match e2e {
@@ -215,6 +221,7 @@ pub fn build(
         "duration_s": ticks_flown.saturating_sub(1) as f64 * config.dt,
         "stages": stages,
         "bridges": bridges,
+        "recording": recording,
         "end_to_end": end_to_end,
         "accuracy": trace.accuracy(&config.areas),
         "swaps": event_json(Change::Swap),

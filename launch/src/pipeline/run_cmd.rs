@@ -65,11 +65,20 @@ pub struct RunArgs {
     /// table sets the rest.
     #[arg(long, value_name = "ADDR")]
     pub mavlink: Option<String>,
+    /// Serve the flight live to Foxglove (the Foxglove WebSocket protocol)
+    /// on HOST:PORT, by default 127.0.0.1:8765; the scenario's `[foxglove]`
+    /// table sets the rest.
+    #[arg(long, value_name = "HOST:PORT", num_args = 0..=1, default_missing_value = "")]
+    pub foxglove: Option<String>,
+    /// Record the flight's Foxglove channels into this MCAP file (zstd chunks).
+    #[arg(long, value_name = "FILE.mcap")]
+    pub record: Option<PathBuf>,
 }
 
 impl RunArgs {
     /// What the flags ask of the launcher for the run `config` describes
-    /// (its bridges: `--mavlink` or the scenario's `[mavlink]` table).
+    /// (its bridges: `--mavlink`, `--foxglove`, `--record` or the scenario's
+    /// `[mavlink]` and `[foxglove]` tables).
     pub(crate) fn launch_options(&self, config: &PipelineConfig) -> LaunchOptions {
         LaunchOptions {
             cores: self.cores.clone(),
@@ -142,6 +151,7 @@ pub(crate) fn prepare(args: &RunArgs) -> Result<PipelineConfig> {
     }
     config.seed = args.seed;
     super::mavlink::apply(&mut config, args)?;
+    super::foxglove::apply(&mut config, args)?;
     config.out =
         std::path::absolute(&args.out).with_context(|| format!("--out {}", args.out.display()))?;
     if let Some(d) = args.duration {

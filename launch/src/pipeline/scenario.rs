@@ -71,6 +71,9 @@ pub struct ScenarioFile {
     /// The MAVLink bridge (README, "MAVLink"): `address`, `messages`,
     /// `system_id`, `component_id`, `fix_timeout_s`, `rate_hz`, `queue`.
     pub mavlink: Option<lodestar_stage::MavlinkConfig>,
+    /// The Foxglove bridge (README, "Foxglove"): `address`, `image_rate_hz`,
+    /// `record`.
+    pub foxglove: Option<lodestar_stage::FoxgloveConfig>,
 }
 
 impl ScenarioFile {
@@ -128,6 +131,7 @@ pub fn default_config() -> PipelineConfig {
         replay: None,
         record: None,
         mavlink: None,
+        foxglove: None,
     }
 }
 
@@ -172,8 +176,10 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
     );
     c.validate()
         .with_context(|| format!("scenario {}", path.display()))?;
-    // Checked by the caller once `--mavlink ADDR` has filled in the address.
+    // Checked by the caller once `--mavlink ADDR`, `--foxglove`, `--record`
+    // have filled them in.
     c.mavlink = f.mavlink;
+    c.foxglove = f.foxglove;
     let reference = c
         .reference()
         .with_context(|| format!("scenario {}", path.display()))?;

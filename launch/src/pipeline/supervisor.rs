@@ -31,7 +31,7 @@ pub const STAGES: [&str; 5] = ["source", "features", "ransac", "pkf", "control"]
 
 /// Processes a run may add beside the five stages (docs/design.md: never
 /// waited on, but supervised, swapped and restarted like the stages).
-pub const BRIDGES: [&str; 1] = ["mavlink"];
+pub const BRIDGES: [&str; 2] = ["mavlink", super::foxglove::STAGE];
 
 /// The bridges the run `config` describes enables, in the order they join
 /// the supervisor's list after the stages.
@@ -39,6 +39,9 @@ pub fn bridges(config: &PipelineConfig) -> Vec<String> {
     let mut out = Vec::new();
     if config.mavlink.is_some() {
         out.push("mavlink".to_string());
+    }
+    if config.foxglove.is_some() {
+        out.push(super::foxglove::STAGE.to_string());
     }
     out
 }
