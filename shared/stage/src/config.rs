@@ -291,13 +291,15 @@ impl MavlinkConfig {
     }
 }
 
-/// The default `feature_grid`: cells of 40 px on a 640x480 frame, about a
-/// dozen points each at the default budget. Spread points pin the attitude
-/// and so the centre: on the Sentinel-2 route they take the fixes'
-/// horizontal error from 24.1 to 17.7 m RMS (median 14.9 to 10.0 m) at the
-/// same 2500 points (`cargo bench -p lodestar-bench --bench fix_study`).
+/// The default `feature_grid`: one cell, the frame's strongest points.
+/// A grid pins the attitude and so the centre where the frames are far up
+/// (`scenarios/sentinel2.toml` uses 16x12: its fixes' horizontal error
+/// drops from 24.1 to 17.7 m RMS at the same 2500 points, `cargo bench -p
+/// lodestar-bench --bench fix_study`), but through an undistorted lens it
+/// picks the stretched, blurred edges' weak points (the replay test's fix
+/// error went from 12.5 to 16.5 m with it), so it is not the default.
 pub fn default_feature_grid() -> [usize; 2] {
-    [16, 12]
+    [1, 1]
 }
 
 /// The Foxglove bridge's settings: a live WebSocket server, an MCAP
