@@ -172,7 +172,7 @@ fn main() {
         writeln!(f, "{header}").expect("write");
     }
     let (mut errs, mut known, mut shared) = (Vec::new(), Vec::new(), Vec::new());
-    let mut times = Vec::new();
+    let (mut times, mut detect_times) = (Vec::new(), Vec::new());
     for (tick, x, v) in truth(&a.scenario).into_iter().step_by(a.every.max(1)) {
         let pose = camera_pose_from_flight(&x, &v, 0.0, &mut rng);
         let mut frame = vec![0u8; 640 * 480];
@@ -184,6 +184,7 @@ fn main() {
         let features = detector
             .detect_scaled(&frame, 640, 480, scale)
             .expect("detect");
+        detect_times.push(started.elapsed().as_secs_f64() * 1e3);
         let prior = PosePrior {
             pose: CameraPose::looking_down(x + normal3(&mut rng) * 10.0, v.y.atan2(v.x)),
             centre_covariance: Matrix3::identity() * 100.0,
@@ -266,16 +267,18 @@ fn main() {
         "true_attitude_error_horizontal_median_m": median(&mut known.clone()),
         "shared_residual_shift_median_m": median(&mut shared.clone()),
         "detect_and_match_median_ms": median(&mut times.clone()),
+        "detect_median_ms": median(&mut detect_times.clone()),
     });
     std::fs::create_dir_all("out/bench").expect("out/bench");
     std::fs::write("out/bench/fix_study.json", summary.to_string())
         .expect("write out/bench/fix_study.json");
     println!(
-        "\nhorizontal fix error RMS {:.1} m; median {:.1} m; with the true attitude {:.1} m; shared residual shift {:.1} m; detection and matching {:.1} ms",
+        "\nhorizontal fix error RMS {:.1} m; median {:.1} m; with the true attitude {:.1} m; shared residual shift {:.1} m; detection and matching {:.1} ms (detection {:.1} ms)",
         rms(&errs),
         median(&mut errs),
         median(&mut known),
         median(&mut shared),
-        median(&mut times)
+        median(&mut times),
+        median(&mut detect_times)
     );
 }

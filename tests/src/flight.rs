@@ -3,7 +3,7 @@
 //! writes (`report.json`, `trace.csv`) and publishes (its truth).
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Command, Output, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
@@ -115,6 +115,41 @@ pub fn run_command(
         .arg(run)
         .args(extra);
     cmd
+}
+
+/// One of the flights [`fly_together`] runs.
+pub struct Flight<'a> {
+    /// Its output folder.
+    pub out: &'a Path,
+    /// Its run name.
+    pub run: String,
+    /// Its extra flags.
+    pub extra: &'a [&'a str],
+    /// What it is, for the message when it fails.
+    pub what: &'a str,
+}
+
+/// The `flights` over `scenario` for `seconds` each, all at once (lockstep
+/// makes each the same whatever the load); waits for all of them and panics,
+/// naming it and with its stderr, on the first that failed.
+pub fn fly_together(scenario: &Path, seconds: f64, flights: &[Flight]) {
+    let children: Vec<_> = flights
+        .iter()
+        .map(|f| {
+            run_command(scenario, f.out, &f.run, seconds, f.extra)
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped())
+                .spawn()
+                .expect("lodestar run starts")
+        })
+        .collect();
+    let outputs: Vec<Output> = children
+        .into_iter()
+        .map(|c| c.wait_with_output().expect("lodestar run ends"))
+        .collect();
+    for (o, f) in outputs.into_iter().zip(flights) {
+        succeed(o, f.what);
+    }
 }
 
 /// The stderr of a run that must have succeeded; panics with it otherwise.

@@ -10,7 +10,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use lodestar_tests::flight::{
-    default_scenario, estimates, report, run_command, run_name, scratch, succeed,
+    default_scenario, estimates, fly_together, report, run_command, run_name, scratch, succeed,
+    Flight,
 };
 use lodestar_tests::lodestar;
 use serde_json::Value;
@@ -263,25 +264,24 @@ fn a_swapped_and_killed_bridge_leaves_the_flight_bit_identical_and_the_recording
         "--kill-at",
         "foxglove@120",
     ];
-    let children: Vec<_> = [
-        (&plain, run_name("fox-plain"), &[][..]),
-        (&bridged, run_name("fox-bridged"), &extra[..]),
-    ]
-    .into_iter()
-    .map(|(out, run, extra)| {
-        run_command(&scenario, out, &run, seconds, extra)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap()
-    })
-    .collect();
-    for (c, what) in children
-        .into_iter()
-        .zip(["plain run", "run with the bridge"])
-    {
-        succeed(c.wait_with_output().unwrap(), what);
-    }
+    fly_together(
+        &scenario,
+        seconds,
+        &[
+            Flight {
+                out: &plain,
+                run: run_name("fox-plain"),
+                extra: &[],
+                what: "plain run",
+            },
+            Flight {
+                out: &bridged,
+                run: run_name("fox-bridged"),
+                extra: &extra,
+                what: "run with the bridge",
+            },
+        ],
+    );
     assert_eq!(
         estimates(&plain),
         estimates(&bridged),

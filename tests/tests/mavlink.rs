@@ -313,6 +313,13 @@ fn pymavlink_receives_heartbeat_gps_input_and_odometry_on_the_estimates() {
         (b["link_errors"].as_u64(), b["dropped"].as_u64()),
         (Some(0), Some(0))
     );
+    // A UDP link to an IP binds its socket once; lockstep stays at the normal priority.
+    assert_eq!(b["connects"].as_u64(), Some(1), "{b}");
+    assert_eq!(
+        b["scheduling"],
+        serde_json::json!(["other (lockstep)"]),
+        "{b}"
+    );
     let lat = &b["send_latency"]["gps_input"];
     assert_eq!(lat["count"].as_u64(), Some(gps.len() as u64));
     assert!(num(lat, "p99_us") > 0.0 && num(lat, "max_us") >= num(lat, "p99_us"));
@@ -446,6 +453,11 @@ fn bad_bridge_settings_are_refused_naming_the_field() {
         "[mavlink]\naddress = \"udpout:127.0.0.1:14550\"\nsystem_id = 0\n",
         &[],
         "mavlink.system_id = 0",
+    );
+    refuse(
+        "[mavlink]\naddress = \"udpout:127.0.0.1:14550\"\nrealtime_priority = 120\n",
+        &[],
+        "mavlink.realtime_priority = 120: must be within 0..=99",
     );
     refuse(
         "[mavlink]\naddress = \"udpout:127.0.0.1:14550\"\nfix_timeout = 3\n",

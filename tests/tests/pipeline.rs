@@ -2,7 +2,7 @@
 //! stage processes over iceoryx2, in lockstep so that every run of a seed is
 //! the same flight. Swaps and crashes must not change that flight at all.
 
-use std::process::{Output, Stdio};
+use std::process::Stdio;
 
 use lodestar_messages::{
     Command as CommandMsg, CorrespondenceMsg, EstimateMsg, Fix, FixStatus, FrameHeader, Matches,
@@ -10,8 +10,8 @@ use lodestar_messages::{
 };
 use lodestar_stage::{Bus, Topic};
 use lodestar_tests::flight::{
-    default_scenario, estimates, num, report, run_command, run_name, scratch, succeed,
-    wait_for_tick, STAGES,
+    default_scenario, estimates, fly_together, num, report, run_command, run_name, scratch,
+    succeed, wait_for_tick, Flight, STAGES,
 };
 use lodestar_tests::{binary, lodestar};
 use serde_json::Value;
@@ -35,30 +35,30 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
     let swaps: Vec<&str> = swaps.iter().map(String::as_str).collect();
     let kills: Vec<&str> = kills.iter().map(String::as_str).collect();
     // The three flights at once: lockstep makes each the same whatever the load.
-    let mut children: Vec<_> = [
-        (&plain, run_name("plain"), &[][..]),
-        (&swapped, run_name("swapped"), &swaps[..]),
-        (&crashed, run_name("crashed"), &kills[..]),
-    ]
-    .into_iter()
-    .map(|(out, run, extra)| {
-        run_command(&scenario, out, &run, seconds, extra)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("lodestar run starts")
-    })
-    .collect();
-    let outputs: Vec<Output> = children
-        .drain(..)
-        .map(|c| c.wait_with_output().unwrap())
-        .collect();
-    for (o, what) in outputs
-        .into_iter()
-        .zip(["plain run", "run with swaps", "run with kills"])
-    {
-        succeed(o, what);
-    }
+    fly_together(
+        &scenario,
+        seconds,
+        &[
+            Flight {
+                out: &plain,
+                run: run_name("plain"),
+                extra: &[],
+                what: "plain run",
+            },
+            Flight {
+                out: &swapped,
+                run: run_name("swapped"),
+                extra: &swaps,
+                what: "run with swaps",
+            },
+            Flight {
+                out: &crashed,
+                run: run_name("crashed"),
+                extra: &kills,
+                what: "run with kills",
+            },
+        ],
+    );
 
     // The plain flight: every frame served by every stage, none lost, and the
     // accuracy with images in the loop. Measured on this flight: position

@@ -1,11 +1,13 @@
-//! `lodestar bench mavlink`: the MAVLink bridge's cost and speed. The same
-//! realtime flight three times on the given cores: without the bridge, with
-//! it sending GPS_INPUT and ODOMETRY to a UDP sink on loopback (this process
-//! reads and counts the datagrams), and with it sending to a loopback port
-//! nobody listens on. Per case: deadline misses, end-to-end p50/p99/max; for
-//! the bridge: messages sent, link errors, drops and the
-//! estimate-publish-to-wire latency p50/p99/max of each message. Writes
-//! `mavlink.json` beside the table.
+//! `lodestar bench mavlink`: the bridges' cost and the MAVLink bridge's
+//! speed. The same realtime flight four times on the given cores: without
+//! any bridge; with the MAVLink bridge sending GPS_INPUT and ODOMETRY to a
+//! UDP sink on loopback (this process reads and counts the datagrams); with
+//! it sending to a loopback port nobody listens on; and with every bridge on
+//! (`--mavlink` to the sink, `--foxglove` on a free loopback port, `--record`
+//! an MCAP file). Per case: deadline misses, end-to-end p50/p99/max and the
+//! p99's ratio to the flight without bridges; for the MAVLink bridge:
+//! messages sent, link errors, drops and the estimate-publish-to-wire latency
+//! p50/p99/max of each message. Writes `mavlink.json` beside the table.
 
 use std::net::UdpSocket;
 use std::path::PathBuf;
@@ -40,13 +42,35 @@ fn count(v: &Value) -> String {
     v.as_u64().map_or("-".into(), |n| n.to_string())
 }
 
-/// The cases: name, and the UDP port the bridge sends to (none: no bridge).
-fn cases(heard: u16, unheard: u16) -> [(&'static str, Option<u16>); 3] {
+/// One flight of the benchmark.
+struct Case {
+    name: &'static str,
+    /// The UDP port the MAVLink bridge sends to (none: no MAVLink bridge).
+    mavlink: Option<u16>,
+    /// The Foxglove bridge serves and records too.
+    foxglove: bool,
+}
+
+/// The cases, in the order they fly.
+fn cases(heard: u16, unheard: u16) -> [Case; 4] {
+    let case = |name, mavlink, foxglove| Case {
+        name,
+        mavlink,
+        foxglove,
+    };
     [
-        ("without", None),
-        ("heard", Some(heard)),
-        ("unheard", Some(unheard)),
+        case("without", None, false),
+        case("heard", Some(heard), false),
+        case("unheard", Some(unheard), false),
+        case("all", Some(heard), true),
     ]
+}
+
+/// A loopback TCP port free now (for the Foxglove server).
+fn free_tcp_port() -> Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
 }
 
 /// Runs the benchmark.
@@ -71,7 +95,13 @@ pub fn run(args: &MavlinkBenchArgs) -> Result<()> {
         .collect::<Vec<_>>()
         .join(",");
     let mut reports = serde_json::Map::new();
-    for (name, bridge) in cases(port, unheard) {
+    for Case {
+        name,
+        mavlink,
+        foxglove,
+    } in cases(port, unheard)
+    {
+        let out = args.out.join(format!("mavlink-{name}"));
         let mut flags: Vec<String> = vec![
             "--mode".into(),
             "realtime".into(),
@@ -85,10 +115,21 @@ pub fn run(args: &MavlinkBenchArgs) -> Result<()> {
         if let Some(scenario) = &args.scenario {
             flags.extend(["--scenario".into(), scenario.display().to_string()]);
         }
-        if let Some(port) = bridge {
+        if let Some(port) = mavlink {
             flags.extend(["--mavlink".into(), format!("udpout:127.0.0.1:{port}")]);
         }
-        let report = run_pipeline(&flags, &args.out.join(format!("mavlink-{name}")))?;
+        if foxglove {
+            std::fs::create_dir_all(&out)?;
+            flags.extend([
+                "--foxglove".into(),
+                format!("127.0.0.1:{}", free_tcp_port()?),
+                "--record".into(),
+                std::path::absolute(out.join("flight.mcap"))?
+                    .display()
+                    .to_string(),
+            ]);
+        }
+        let report = run_pipeline(&flags, &out)?;
         reports.insert(name.into(), report);
     }
     let e2e = |r: &Value, k: &str| r["end_to_end"][k].as_f64().unwrap_or(f64::NAN);
@@ -97,7 +138,7 @@ pub fn run(args: &MavlinkBenchArgs) -> Result<()> {
         "{:<8} {:>7} {:>9} {:>9} {:>9} {:>10}",
         "bridge", "misses", "e2e p50", "e2e p99", "e2e max", "p99 ratio"
     );
-    for (name, _) in cases(port, unheard) {
+    for Case { name, .. } in cases(port, unheard) {
         let r = &reports[name];
         println!(
             "{:<8} {:>7} {:>7.2}ms {:>7.2}ms {:>7.2}ms {:>10.3}",
@@ -114,7 +155,7 @@ pub fn run(args: &MavlinkBenchArgs) -> Result<()> {
         "bridge", "message", "sent", "dropped", "errors", "wire p50", "wire p99", "wire max"
     );
     let mut summary = serde_json::Map::new();
-    for (name, bridge) in cases(port, unheard) {
+    for Case { name, mavlink, .. } in cases(port, unheard) {
         let r = &reports[name];
         let mut case = json!({
             "deadline_misses": r["end_to_end"]["deadline_misses"],
@@ -122,7 +163,7 @@ pub fn run(args: &MavlinkBenchArgs) -> Result<()> {
             "e2e_p99_us": e2e(r, "p99_us"),
             "e2e_p99_ratio": e2e(r, "p99_us") / p99_without,
         });
-        if bridge.is_some() {
+        if mavlink.is_some() {
             let b = &r["bridges"]["mavlink"];
             for kind in ["gps_input", "odometry"] {
                 let l = &b["send_latency"][kind];

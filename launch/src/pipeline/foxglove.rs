@@ -16,13 +16,14 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use lodestar_stage::config::DEFAULT_FOXGLOVE_ADDRESS;
 use lodestar_stage::{FoxgloveConfig, PipelineConfig};
 use serde_json::{json, Value};
 
 use super::report::MergedStage;
 use super::run_cmd::RunArgs;
+use super::schedule::refuse_for_absent_bridge;
 
 /// The bridge's process name (its binary is `lodestar-foxglove`).
 pub const STAGE: &str = "foxglove";
@@ -55,17 +56,13 @@ pub fn apply(config: &mut PipelineConfig, args: &RunArgs) -> Result<()> {
             }
             f.validate(config.dt)?;
         }
-        None => {
-            let flag = args
-                .swap_at
-                .iter()
-                .map(|a| ("--swap-at", a))
-                .chain(args.kill_at.iter().map(|a| ("--kill-at", a)))
-                .find(|(_, (stage, _))| stage == STAGE);
-            if let Some((flag, (_, tick))) = flag {
-                bail!("{flag} foxglove@{tick}: no Foxglove bridge runs (give --foxglove, --record FILE.mcap or a [foxglove] table)");
-            }
-        }
+        None => refuse_for_absent_bridge(
+            &args.swap_at,
+            &args.kill_at,
+            STAGE,
+            "Foxglove bridge",
+            "give --foxglove, --record FILE.mcap or a [foxglove] table",
+        )?,
     }
     Ok(())
 }

@@ -12,6 +12,7 @@ use serde_json::{json, Value};
 use super::evaluator::Trace;
 use super::report::MergedStage;
 use super::run_cmd::RunArgs;
+use super::schedule::refuse_for_absent_bridge;
 
 /// Fills in `config.mavlink` from `--mavlink ADDR` (over the scenario's
 /// `[mavlink]` table, whose other keys stay) and checks it, naming the field;
@@ -26,17 +27,13 @@ pub fn apply(config: &mut PipelineConfig, args: &RunArgs) -> Result<()> {
             bail!("mavlink.address: the scenario's [mavlink] table needs an address (or give --mavlink ADDR)")
         }
         Some(m) => m.validate(config.dt)?,
-        None => {
-            let flag = args
-                .swap_at
-                .iter()
-                .map(|a| ("--swap-at", a))
-                .chain(args.kill_at.iter().map(|a| ("--kill-at", a)))
-                .find(|(_, (stage, _))| stage == "mavlink");
-            if let Some((flag, (_, tick))) = flag {
-                bail!("{flag} mavlink@{tick}: no MAVLink bridge runs (give --mavlink ADDR or a [mavlink] table)");
-            }
-        }
+        None => refuse_for_absent_bridge(
+            &args.swap_at,
+            &args.kill_at,
+            "mavlink",
+            "MAVLink bridge",
+            "give --mavlink ADDR or a [mavlink] table",
+        )?,
     }
     Ok(())
 }
@@ -124,6 +121,12 @@ pub fn report(m: &MergedStage) -> Value {
         "dropped": sum("dropped"),
         "last_error": last_error,
         "send_latency": latency,
+        // Each instance's (a swap or restart starts another).
+        "scheduling": m
+            .records
+            .iter()
+            .filter_map(|r| r.extra.get("scheduling").and_then(Value::as_str))
+            .collect::<Vec<_>>(),
         "instances": m.records.len(),
     })
 }

@@ -39,6 +39,27 @@ impl Schedule {
     }
 }
 
+/// Refuses a `--swap-at NAME@T` or `--kill-at NAME@T` among `swaps` and
+/// `kills` for a bridge `name` the run does not start; the message names the
+/// flag and says how to start the bridge (`how`).
+pub fn refuse_for_absent_bridge(
+    swaps: &[(String, u64)],
+    kills: &[(String, u64)],
+    name: &str,
+    what: &str,
+    how: &str,
+) -> anyhow::Result<()> {
+    let flag = swaps
+        .iter()
+        .map(|a| ("--swap-at", a))
+        .chain(kills.iter().map(|a| ("--kill-at", a)))
+        .find(|(_, (stage, _))| stage == name);
+    match flag {
+        Some((flag, (_, tick))) => anyhow::bail!("{flag} {name}@{tick}: no {what} runs ({how})"),
+        None => Ok(()),
+    }
+}
+
 fn take_due(entries: &mut Vec<(String, u64)>, tick: u64) -> Vec<Due> {
     let mut due = Vec::new();
     entries.retain(|(stage, at)| {

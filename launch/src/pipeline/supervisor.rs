@@ -34,14 +34,17 @@ pub const STAGES: [&str; 5] = ["source", "features", "ransac", "pkf", "control"]
 pub const BRIDGES: [&str; 2] = ["mavlink", super::foxglove::STAGE];
 
 /// The bridges the run `config` describes enables, in the order they join
-/// the supervisor's list after the stages.
+/// the supervisor's list after the stages. The list starts from its end, so
+/// the MAVLink bridge (last) attaches first: a topic's publisher wakes its
+/// listeners in the order they attached, and the autopilot's estimate is
+/// the one that must not wait behind the others.
 pub fn bridges(config: &PipelineConfig) -> Vec<String> {
     let mut out = Vec::new();
-    if config.mavlink.is_some() {
-        out.push("mavlink".to_string());
-    }
     if config.foxglove.is_some() {
         out.push(super::foxglove::STAGE.to_string());
+    }
+    if config.mavlink.is_some() {
+        out.push("mavlink".to_string());
     }
     out
 }

@@ -184,11 +184,10 @@ impl Stage for Bridge {
         }
         while let Some(m) = self.matches.next_valid(ctx.metrics) {
             let m = m.payload();
-            self.recent_matches
-                .push_back((m.stamp.tick, m.entries().to_vec()));
-            if self.recent_matches.len() > PAIRING {
-                self.recent_matches.pop_front();
-            }
+            keep_recent(
+                &mut self.recent_matches,
+                (m.stamp.tick, m.entries().to_vec()),
+            );
         }
         for t in self.truth.drain(ctx.metrics) {
             if !newer(self.served.truth, t.stamp.tick) {
@@ -196,10 +195,7 @@ impl Stage for Bridge {
             }
             self.served.truth = Some(t.stamp.tick);
             outlet.offer(Item::Truth(t));
-            self.recent_truth.push_back(t);
-            if self.recent_truth.len() > PAIRING {
-                self.recent_truth.pop_front();
-            }
+            keep_recent(&mut self.recent_truth, t);
         }
         for f in self.fixes.drain(ctx.metrics) {
             if !newer(self.served.fix, f.stamp.tick) {
@@ -275,6 +271,14 @@ impl Stage for Bridge {
             "dropped": progress.as_ref().map(|p| p.dropped.clone()),
             "error": progress.as_ref().and_then(|p| p.error.clone()),
         })
+    }
+}
+
+/// Appends `item` to `recent`, keeping the newest [`PAIRING`].
+fn keep_recent<T>(recent: &mut VecDeque<T>, item: T) {
+    recent.push_back(item);
+    if recent.len() > PAIRING {
+        recent.pop_front();
     }
 }
 

@@ -21,7 +21,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use anyhow::{anyhow, Context as _, Result};
-use foxglove::messages::{ImageAnnotations, LocationFix, PoseInFrame, RawImage};
+use foxglove::messages::{Color, ImageAnnotations, LocationFix, PoseInFrame, RawImage, Timestamp};
 use foxglove::{Channel, Context, McapCompression, McapWriteOptions, McapWriter, RawChannel};
 use foxglove::{McapWriterHandle, Schema, WebSocketServer, WebSocketServerHandle};
 use lodestar_messages::{CorrespondenceMsg, EstimateMsg, Fix, FixStatus, StageStats, Truth};
@@ -227,6 +227,13 @@ impl Drop for Outlet {
 }
 
 /// The channels of the bridge, by topic.
+/// When a message happened: its timestamp, its log time (Unix ns) and tick.
+struct MessageTime {
+    ts: Timestamp,
+    unix: u64,
+    tick: u64,
+}
+
 struct Channels {
     image: Channel<RawImage>,
     inliers: Channel<ImageAnnotations>,
@@ -401,6 +408,35 @@ impl Sinks {
         self.geo.to_wgs84(p[0], p[1], p[2]).ok()
     }
 
+    /// The message times of a capture at `capture_ns` of `tick`.
+    fn at(&self, capture_ns: u64, tick: u64) -> MessageTime {
+        MessageTime {
+            ts: self.clock.timestamp(capture_ns),
+            unix: self.clock.unix_ns(capture_ns),
+            tick,
+        }
+    }
+
+    /// Logs the local point `frame.1` as a `LocationFix` of `frame.0` on the
+    /// channel `channel` picks (named `topic`), when the world's CRS maps it
+    /// to WGS 84.
+    fn log_location(
+        &mut self,
+        channel: fn(&Channels) -> &Channel<LocationFix>,
+        topic: &'static str,
+        at: &MessageTime,
+        frame: (&str, &[f64]),
+        covariance: Option<[[f64; 3]; 3]>,
+        colour: Color,
+    ) {
+        let Some(lla) = self.wgs84(frame.1) else {
+            return;
+        };
+        let fix = convert::location(at.ts, at.tick, frame.0, lla, covariance, Some(colour));
+        channel(&self.channels).log_with_time(&fix, at.unix);
+        self.count(topic);
+    }
+
     fn log(&mut self, item: Item, images: &AtomicUsize) {
         use topics::*;
         match item {
@@ -419,49 +455,39 @@ impl Sinks {
                 self.count(IMAGE);
             }
             Item::Estimate(e) => {
-                let t = e.stamp.capture_ns;
-                let (ts, unix) = (self.clock.timestamp(t), self.clock.unix_ns(t));
+                let at = self.at(e.stamp.capture_ns, e.stamp.tick);
                 let position = [e.x[0], e.x[1], e.x[2]];
-                let pose = convert::pose(ts, position, nalgebra::UnitQuaternion::identity());
-                self.channels.estimate_pose.log_with_time(&pose, unix);
+                let pose = convert::pose(at.ts, position, nalgebra::UnitQuaternion::identity());
+                self.channels.estimate_pose.log_with_time(&pose, at.unix);
                 self.count(ESTIMATE_POSE);
-                if let Some(lla) = self.wgs84(&position) {
-                    let cov = std::array::from_fn(|i| std::array::from_fn(|j| e.p[i][j]));
-                    let fix = convert::location(
-                        ts,
-                        e.stamp.tick,
-                        WORLD_FRAME_ESTIMATE,
-                        lla,
-                        Some(cov),
-                        Some(convert::rgb(0.2, 0.5, 1.0)),
-                    );
-                    self.channels.estimate_location.log_with_time(&fix, unix);
-                    self.count(ESTIMATE_LOCATION);
-                }
+                let cov = std::array::from_fn(|i| std::array::from_fn(|j| e.p[i][j]));
+                self.log_location(
+                    |c| &c.estimate_location,
+                    ESTIMATE_LOCATION,
+                    &at,
+                    (WORLD_FRAME_ESTIMATE, &position),
+                    Some(cov),
+                    convert::rgb(0.2, 0.5, 1.0),
+                );
                 self.first_tick.get_or_insert(e.stamp.tick);
                 self.last_tick = Some(e.stamp.tick);
             }
             Item::Fix(f, matches, intrinsics) => {
-                let t = f.stamp.capture_ns;
-                let (ts, unix) = (self.clock.timestamp(t), self.clock.unix_ns(t));
                 if f.status() != Some(FixStatus::Ok) {
                     return;
                 }
-                let pose = convert::pose(ts, f.centre, convert::camera_orientation(&f.rotation));
-                self.channels.fix_pose.log_with_time(&pose, unix);
+                let at = self.at(f.stamp.capture_ns, f.stamp.tick);
+                let pose = convert::pose(at.ts, f.centre, convert::camera_orientation(&f.rotation));
+                self.channels.fix_pose.log_with_time(&pose, at.unix);
                 self.count(FIX_POSE);
-                if let Some(lla) = self.wgs84(&f.centre) {
-                    let fix = convert::location(
-                        ts,
-                        f.stamp.tick,
-                        "fix",
-                        lla,
-                        Some(f.centre_covariance),
-                        Some(convert::rgb(1.0, 0.6, 0.1)),
-                    );
-                    self.channels.fix_location.log_with_time(&fix, unix);
-                    self.count(FIX_LOCATION);
-                }
+                self.log_location(
+                    |c| &c.fix_location,
+                    FIX_LOCATION,
+                    &at,
+                    ("fix", &f.centre),
+                    Some(f.centre_covariance),
+                    convert::rgb(1.0, 0.6, 0.1),
+                );
                 if !matches.is_empty() {
                     let (inl, out) = convert::split_inliers(
                         &matches,
@@ -470,42 +496,33 @@ impl Sinks {
                         &intrinsics,
                         self.inlier_px,
                     );
-                    let a = convert::annotations(ts, &inl, &out);
-                    self.channels.inliers.log_with_time(&a, unix);
+                    let a = convert::annotations(at.ts, &inl, &out);
+                    self.channels.inliers.log_with_time(&a, at.unix);
                     self.count(INLIERS);
                 }
             }
             Item::Truth(t) => {
-                let c = t.stamp.capture_ns;
-                let (ts, unix) = (self.clock.timestamp(c), self.clock.unix_ns(c));
+                let at = self.at(t.stamp.capture_ns, t.stamp.tick);
                 let position = [t.state[0], t.state[1], t.state[2]];
-                let pose = convert::pose(ts, position, nalgebra::UnitQuaternion::identity());
-                self.channels.truth_pose.log_with_time(&pose, unix);
+                let pose = convert::pose(at.ts, position, nalgebra::UnitQuaternion::identity());
+                self.channels.truth_pose.log_with_time(&pose, at.unix);
                 self.count(TRUTH_POSE);
-                if let Some(lla) = self.wgs84(&position) {
-                    let fix = convert::location(
-                        ts,
-                        t.stamp.tick,
-                        "truth",
-                        lla,
-                        None,
-                        Some(convert::rgb(0.1, 0.8, 0.2)),
-                    );
-                    self.channels.truth_location.log_with_time(&fix, unix);
-                    self.count(TRUTH_LOCATION);
-                }
-                if let Some(lla) = self.wgs84(&t.reference) {
-                    let fix = convert::location(
-                        ts,
-                        t.stamp.tick,
-                        "reference",
-                        lla,
-                        None,
-                        Some(convert::rgb(0.6, 0.6, 0.6)),
-                    );
-                    self.channels.reference_location.log_with_time(&fix, unix);
-                    self.count(REFERENCE_LOCATION);
-                }
+                self.log_location(
+                    |c| &c.truth_location,
+                    TRUTH_LOCATION,
+                    &at,
+                    ("truth", &position),
+                    None,
+                    convert::rgb(0.1, 0.8, 0.2),
+                );
+                self.log_location(
+                    |c| &c.reference_location,
+                    REFERENCE_LOCATION,
+                    &at,
+                    ("reference", &t.reference),
+                    None,
+                    convert::rgb(0.6, 0.6, 0.6),
+                );
             }
             Item::Accuracy(capture_ns, value) => {
                 let bytes = value.to_string().into_bytes();

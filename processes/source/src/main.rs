@@ -119,6 +119,9 @@ impl Source {
             Some(r) => {
                 let dataset = Dataset::load(&r.dir, config.dt)
                     .with_context(|| format!("replay {}", r.dir.display()))?;
+                // The undistortion on the low-priority prefetch thread alone,
+                // never on OpenCV workers that would preempt this loop.
+                lodestar_dataset::decode_on_the_calling_thread()?;
                 let reader = dataset.reader()?;
                 let undistorts = reader.undistorts();
                 let schedule = dataset.schedule(config.dt, config.ticks);

@@ -1,16 +1,27 @@
 //! A MAVLink link that never blocks its caller.
 //!
-//! [`Link::send`] puts a message on a bounded queue and returns; when the
-//! queue is full the oldest message is dropped (and counted), because a
-//! navigation source's newest estimate is the one that matters. A thread of
-//! the link's own takes messages off the queue (sleeping on it: no polling)
-//! and writes them to the connection. A connection that cannot be opened or
-//! a write that fails (a TCP peer gone, a UDP port refused) is counted as a
-//! link error; the connection is dropped and reopened no sooner than an
-//! exponential back-off (100 ms doubling to 2 s) allows, and the messages
-//! that come while the link is down are dropped and counted, not queued,
-//! so that the autopilot never gets a burst of stale positions.
+//! A `udpout:IP:PORT` link sends from the caller's own thread: the frame is
+//! written into a reused buffer and handed to a non-blocking UDP socket, so
+//! the estimate reaches the wire without a hop to another thread (the hop
+//! cost a wake-up: 1.5-1.7 ms at p99 on a loaded two-core machine). A
+//! datagram the socket cannot take at once (its buffer full) is dropped and
+//! counted, never waited for.
+//!
+//! Every other link (`tcpout`, `serial`, a `udpout` to a host name that needs
+//! a lookup) may block in connect or write, so [`Link::send`] puts its
+//! message on a bounded queue and returns; when the queue is full the oldest
+//! message is dropped (and counted), because a navigation source's newest
+//! estimate is the one that matters. A thread of the link's own takes
+//! messages off the queue (sleeping on it: no polling) and writes them to the
+//! connection. A connection that cannot be opened or a write that fails (a
+//! TCP peer gone, a UDP port refused) is counted as a link error; the
+//! connection is dropped and reopened no sooner than an exponential back-off
+//! (100 ms doubling to 2 s) allows, and the messages that come while the link
+//! is down are dropped and counted, not queued, so that the autopilot never
+//! gets a burst of stale positions.
 
+use std::io::ErrorKind;
+use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -98,21 +109,45 @@ impl LinkStats {
 
 /// The sending side of a MAVLink connection (see the module doc).
 pub struct Link {
+    path: Path,
+    stats: Arc<Mutex<LinkStats>>,
+    dropped: Arc<AtomicU64>,
+}
+
+/// How a [`Link`] reaches the wire.
+enum Path {
+    /// Straight from the caller: a non-blocking UDP socket.
+    Datagram(DatagramPath),
+    /// Through the link's thread.
+    Queued(QueuedPath),
+}
+
+/// A `udpout` link to an IP address, sent on the caller's thread.
+struct DatagramPath {
+    /// Unbound until the first send; `None` again after a failed bind.
+    socket: Option<UdpSocket>,
+    to: SocketAddr,
+    address: String,
+    header: MavHeader,
+    /// The frame being written, reused (no allocation per message).
+    frame: Vec<u8>,
+}
+
+/// The queue to the link's thread.
+struct QueuedPath {
     queue: Sender<Outgoing>,
     /// The queue's other end, to drop the oldest message when it is full.
     oldest: Receiver<Outgoing>,
-    stats: Arc<Mutex<LinkStats>>,
-    dropped: Arc<AtomicU64>,
 }
 
 impl Link {
     /// A link to `address` (the mavlink crate's format: `udpout:HOST:PORT`,
     /// `tcpout:HOST:PORT`, `serial:DEVICE:BAUD`) sending as
-    /// `system_id`/`component_id`, holding at most `queue` messages. The
-    /// connection is opened by the link's thread (a failure is a link error,
-    /// retried), so this never waits on the network.
+    /// `system_id`/`component_id`, holding at most `queue` messages when it
+    /// sends through its thread. A connection is opened by the link's thread
+    /// (a failure is a link error, retried), so this never waits on the
+    /// network.
     pub fn open(address: &str, system_id: u8, component_id: u8, queue: usize) -> Link {
-        let (tx, rx) = bounded::<Outgoing>(queue.max(1));
         let stats = Arc::new(Mutex::new(LinkStats::new()));
         let dropped = Arc::new(AtomicU64::new(0));
         let header = MavHeader {
@@ -120,41 +155,36 @@ impl Link {
             component_id,
             sequence: 0,
         };
-        let thread = LinkThread {
-            address: address.to_string(),
-            header,
-            rx: rx.clone(),
-            stats: stats.clone(),
-            dropped: dropped.clone(),
+        let path = match udpout_ip(address) {
+            Some(to) => Path::Datagram(DatagramPath {
+                socket: None,
+                to,
+                address: address.to_string(),
+                header,
+                frame: Vec::with_capacity(MAX_FRAME),
+            }),
+            None => Path::Queued(QueuedPath::spawn(
+                address,
+                header,
+                queue,
+                stats.clone(),
+                dropped.clone(),
+            )),
         };
-        std::thread::Builder::new()
-            .name("mavlink-send".into())
-            .spawn(move || thread.run())
-            .expect("a thread for the MAVLink link");
         Link {
-            queue: tx,
-            oldest: rx,
+            path,
             stats,
             dropped,
         }
     }
 
-    /// Queues `message` without waiting; drops the oldest queued message
-    /// (counted) when the queue is full.
-    pub fn send(&self, message: Outgoing) {
-        match self.queue.try_send(message) {
-            Ok(()) => {}
-            Err(TrySendError::Full(message)) => {
-                if self.oldest.try_recv().is_ok() {
-                    self.dropped.fetch_add(1, Ordering::Relaxed);
-                }
-                if self.queue.try_send(message).is_err() {
-                    self.dropped.fetch_add(1, Ordering::Relaxed);
-                }
-            }
-            Err(TrySendError::Disconnected(_)) => {
-                self.dropped.fetch_add(1, Ordering::Relaxed);
-            }
+    /// Sends `message` without waiting: written to the wire now (a datagram
+    /// link; dropped and counted when the socket cannot take it), or queued,
+    /// dropping the oldest queued message (counted) when the queue is full.
+    pub fn send(&mut self, message: Outgoing) {
+        match &mut self.path {
+            Path::Datagram(d) => d.send(message, &self.stats, &self.dropped),
+            Path::Queued(q) => q.send(message, &self.dropped),
         }
     }
 
@@ -190,6 +220,147 @@ impl Link {
             "last_error": s.last_error,
             "send_latency": latency,
         })
+    }
+}
+
+/// The longest MAVLink 2 frame: header 10, payload 255, checksum 2, signature 13.
+const MAX_FRAME: usize = 280;
+
+/// The IP address and port of a `udpout:IP:PORT` address; `None` for any
+/// other address (a host name needs a lookup that may block).
+fn udpout_ip(address: &str) -> Option<SocketAddr> {
+    address.strip_prefix("udpout:")?.parse().ok()
+}
+
+impl DatagramPath {
+    fn send(&mut self, out: Outgoing, stats: &Mutex<LinkStats>, dropped: &AtomicU64) {
+        if self.socket.is_none() {
+            match self.bind() {
+                Ok(s) => {
+                    self.socket = Some(s);
+                    update(stats, |s| s.connects += 1);
+                }
+                Err(e) => {
+                    let what = format!("cannot open a UDP socket for {}: {e}", self.address);
+                    fail(stats, what);
+                    dropped.fetch_add(1, Ordering::Relaxed);
+                    return;
+                }
+            }
+        }
+        self.frame.clear();
+        let header = self.header;
+        // Per-link sequence numbers, as MAVLink asks.
+        self.header.sequence = self.header.sequence.wrapping_add(1);
+        if let Err(e) = mavlink::write_v2_msg(&mut self.frame, header, &out.message) {
+            fail(stats, format!("cannot encode a MAVLink frame: {e}"));
+            dropped.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+        let socket = self.socket.as_ref().expect("bound above");
+        match socket.send_to(&self.frame, self.to) {
+            Ok(_) => {
+                let wire_ns = now_ns();
+                update(stats, |s| s.sent_one(&out, wire_ns));
+            }
+            Err(e) if e.kind() == ErrorKind::WouldBlock => {
+                dropped.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(e) => {
+                fail(stats, format!("cannot send to {}: {e}", self.address));
+                dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// A non-blocking socket on any local port of the destination's family.
+    fn bind(&self) -> std::io::Result<UdpSocket> {
+        let any: SocketAddr = if self.to.is_ipv4() {
+            "0.0.0.0:0"
+        } else {
+            "[::]:0"
+        }
+        .parse()
+        .expect("a valid wildcard address");
+        let socket = UdpSocket::bind(any)?;
+        socket.set_nonblocking(true)?;
+        Ok(socket)
+    }
+}
+
+impl QueuedPath {
+    /// The queue and the thread that drains it into a connection to `address`.
+    fn spawn(
+        address: &str,
+        header: MavHeader,
+        queue: usize,
+        stats: Arc<Mutex<LinkStats>>,
+        dropped: Arc<AtomicU64>,
+    ) -> QueuedPath {
+        let (tx, rx) = bounded::<Outgoing>(queue.max(1));
+        let thread = LinkThread {
+            address: address.to_string(),
+            header,
+            rx: rx.clone(),
+            stats,
+            dropped,
+        };
+        std::thread::Builder::new()
+            .name("mavlink-send".into())
+            .spawn(move || thread.run())
+            .expect("a thread for the MAVLink link");
+        QueuedPath {
+            queue: tx,
+            oldest: rx,
+        }
+    }
+
+    fn send(&self, message: Outgoing, dropped: &AtomicU64) {
+        match self.queue.try_send(message) {
+            Ok(()) => {}
+            Err(TrySendError::Full(message)) => {
+                if self.oldest.try_recv().is_ok() {
+                    dropped.fetch_add(1, Ordering::Relaxed);
+                }
+                if self.queue.try_send(message).is_err() {
+                    dropped.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+            Err(TrySendError::Disconnected(_)) => {
+                dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+}
+
+impl LinkStats {
+    /// `out` was written to the wire at `wire_ns`.
+    fn sent_one(&mut self, out: &Outgoing, wire_ns: u64) {
+        self.sent[out.kind as usize] += 1;
+        if out.publish_ns > 0 {
+            let ns = wire_ns.saturating_sub(out.publish_ns).clamp(1, MAX_NS);
+            let _ = self.latency_ns[out.kind as usize].record(ns);
+        }
+    }
+}
+
+/// Changes the figures under their lock.
+fn update(stats: &Mutex<LinkStats>, f: impl FnOnce(&mut LinkStats)) {
+    let mut s = stats.lock().unwrap_or_else(|e| e.into_inner());
+    f(&mut s);
+}
+
+/// Counts a link error; says it on stderr the first time it differs from the last.
+fn fail(stats: &Mutex<LinkStats>, what: String) {
+    let first = {
+        let mut s = stats.lock().unwrap_or_else(|e| e.into_inner());
+        s.link_errors += 1;
+        let first = s.last_error != what;
+        s.last_error = what.clone();
+        first
+    };
+    if first {
+        eprintln!("lodestar-mavlink: {what} (counted, retrying)");
     }
 }
 
@@ -278,13 +449,7 @@ impl LinkThread {
                 Ok(_) => {
                     let wire_ns = now_ns();
                     backoff = BACKOFF_MIN;
-                    self.update(|s| {
-                        s.sent[out.kind as usize] += 1;
-                        if out.publish_ns > 0 {
-                            let ns = wire_ns.saturating_sub(out.publish_ns).clamp(1, MAX_NS);
-                            let _ = s.latency_ns[out.kind as usize].record(ns);
-                        }
-                    });
+                    self.update(|s| s.sent_one(&out, wire_ns));
                 }
                 Err(e) => {
                     self.fail(format!("cannot send to {}: {e}", self.address));
@@ -298,21 +463,11 @@ impl LinkThread {
     }
 
     fn update(&self, f: impl FnOnce(&mut LinkStats)) {
-        let mut s = self.stats.lock().unwrap_or_else(|e| e.into_inner());
-        f(&mut s);
+        update(&self.stats, f);
     }
 
     fn fail(&self, what: String) {
-        let first = {
-            let mut s = self.stats.lock().unwrap_or_else(|e| e.into_inner());
-            s.link_errors += 1;
-            let first = s.last_error != what;
-            s.last_error = what.clone();
-            first
-        };
-        if first {
-            eprintln!("lodestar-mavlink: {what} (counted, retrying)");
-        }
+        fail(&self.stats, what);
     }
 }
 
@@ -341,6 +496,14 @@ mod tests {
         }
     }
 
+    /// The queue of a link that sends through its thread.
+    fn queue_of(link: &Link) -> &Receiver<Outgoing> {
+        match &link.path {
+            Path::Queued(q) => &q.oldest,
+            Path::Datagram(_) => panic!("a datagram link has no queue"),
+        }
+    }
+
     fn wait_for(link: &Link, f: impl Fn(&LinkStats) -> bool) -> LinkStats {
         // Bounded: 5 s of 10 ms sleeps, the test's own patience.
         for _ in 0..500 {
@@ -358,15 +521,59 @@ mod tests {
         let peer = UdpSocket::bind("127.0.0.1:0").unwrap();
         peer.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
         let port = peer.local_addr().unwrap().port();
-        let link = Link::open(&format!("udpout:127.0.0.1:{port}"), 42, 197, 8);
+        let mut link = Link::open(&format!("udpout:127.0.0.1:{port}"), 42, 197, 8);
+        assert!(matches!(link.path, Path::Datagram(_)), "an IP: no thread");
+        for _ in 0..3 {
+            link.send(hb());
+        }
+        let mut buf = [0u8; 300];
+        for sequence in 0..3 {
+            let n = peer.recv(&mut buf).unwrap();
+            let mut reader = mavlink::MavlinkReader::new(&buf[..n]);
+            let (header, msg) = reader.read_any_message::<MavMessage>().unwrap();
+            assert_eq!(
+                (header.system_id, header.component_id, header.sequence),
+                (42, 197, sequence)
+            );
+            assert!(matches!(msg, MavMessage::HEARTBEAT(_)));
+        }
+        // Sent on the caller's thread: counted before `send` returned.
+        let s = link.stats();
+        assert_eq!((s.sent[0], s.connects, s.link_errors), (3, 1, 0));
+    }
+
+    #[test]
+    fn a_udp_link_to_a_host_name_sends_through_its_thread() {
+        let peer = UdpSocket::bind("127.0.0.1:0").unwrap();
+        peer.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let port = peer.local_addr().unwrap().port();
+        let mut link = Link::open(&format!("udpout:localhost:{port}"), 42, 197, 8);
+        assert!(matches!(link.path, Path::Queued(_)), "a lookup may block");
         link.send(hb());
         let mut buf = [0u8; 300];
         let n = peer.recv(&mut buf).unwrap();
         let mut reader = mavlink::MavlinkReader::new(&buf[..n]);
-        let (header, msg) = reader.read_any_message::<MavMessage>().unwrap();
+        let (header, _) = reader.read_any_message::<MavMessage>().unwrap();
         assert_eq!((header.system_id, header.component_id), (42, 197));
-        assert!(matches!(msg, MavMessage::HEARTBEAT(_)));
         assert_eq!(wait_for(&link, |s| s.sent[0] == 1).sent[0], 1);
+    }
+
+    #[test]
+    fn a_udp_link_nobody_listens_to_never_blocks() {
+        // A port bound and let go: the datagrams go nowhere, as with a
+        // ground station not yet started. They are sent, not refused.
+        let port = UdpSocket::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let mut link = Link::open(&format!("udpout:127.0.0.1:{port}"), 1, 197, 8);
+        for _ in 0..1000 {
+            link.send(hb());
+        }
+        let s = link.stats();
+        assert_eq!(s.sent[0] + s.dropped, 1000, "every message accounted for");
+        assert_eq!(s.link_errors, 0, "{}", s.last_error);
     }
 
     #[test]
@@ -376,7 +583,7 @@ mod tests {
             let l = TcpListener::bind("127.0.0.1:0").unwrap();
             l.local_addr().unwrap().port()
         };
-        let link = Link::open(&format!("tcpout:127.0.0.1:{port}"), 1, 197, 4);
+        let mut link = Link::open(&format!("tcpout:127.0.0.1:{port}"), 1, 197, 4);
         for _ in 0..100 {
             link.send(hb());
         }
@@ -410,15 +617,15 @@ mod tests {
             let l = TcpListener::bind("127.0.0.1:0").unwrap();
             l.local_addr().unwrap().port()
         };
-        let link = Link::open(&format!("tcpin:127.0.0.1:{port}"), 1, 197, 2);
+        let mut link = Link::open(&format!("tcpin:127.0.0.1:{port}"), 1, 197, 2);
         link.send(hb());
         for _ in 0..500 {
-            if link.oldest.is_empty() {
+            if queue_of(&link).is_empty() {
                 break;
             }
             std::thread::sleep(Duration::from_millis(10));
         }
-        assert!(link.oldest.is_empty(), "the link's thread took nothing");
+        assert!(queue_of(&link).is_empty(), "the link's thread took nothing");
         let (done, finished) = std::sync::mpsc::channel();
         let caller = std::thread::spawn(move || {
             for i in 2..=100 {
@@ -437,7 +644,7 @@ mod tests {
         assert_eq!(s.dropped, 97);
         assert_eq!(s.sent, [0, 0, 0]);
         let link = caller.join().unwrap();
-        let left: Vec<u64> = link.oldest.try_iter().map(|m| m.publish_ns).collect();
+        let left: Vec<u64> = queue_of(&link).try_iter().map(|m| m.publish_ns).collect();
         assert_eq!(left, vec![99, 100], "the newest two stay queued");
     }
 
@@ -446,9 +653,11 @@ mod tests {
         // A link whose thread is stuck: an unbounded TCP connect is not
         // needed, the queue is filled faster than any thread drains it.
         let (tx, rx) = bounded::<Outgoing>(2);
-        let link = Link {
-            queue: tx,
-            oldest: rx.clone(),
+        let mut link = Link {
+            path: Path::Queued(QueuedPath {
+                queue: tx,
+                oldest: rx.clone(),
+            }),
             stats: Arc::new(Mutex::new(LinkStats::new())),
             dropped: Arc::new(AtomicU64::new(0)),
         };

@@ -71,6 +71,7 @@ fn main() {
         eprintln!("usage: cargo bench -p lodestar-dataset --bench replay -- DATASET_DIR");
         std::process::exit(2);
     };
+    lodestar_dataset::decode_on_the_calling_thread().expect("OpenCV threads");
     let d = Dataset::load(std::path::Path::new(&dir), 0.1)
         .unwrap_or_else(|e| panic!("dataset {dir}: {e}"));
     let files: Vec<_> = d

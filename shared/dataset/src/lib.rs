@@ -40,7 +40,7 @@ use serde::{Deserialize, Serialize};
 
 pub use error::DatasetError;
 pub use frames::{FrameReader, FrameRef};
-pub use prefetch::Prefetcher;
+pub use prefetch::{decode_on_the_calling_thread, Prefetcher};
 pub use writer::DatasetWriter;
 
 use error::io;

@@ -4,12 +4,43 @@
 //! copy of a ready frame, not a PNG decode. The thread blocks on its
 //! request channel and the source on the answer (no polling); a frame the
 //! source skipped (a realtime catch-up, a hand-over) is passed over.
+//!
+//! The thread runs at a lower priority (nice +[`PREFETCH_NICE`]): it has a
+//! whole tick of slack, and at its own priority the decode it starts when the
+//! source takes a frame (and asks for the next) took the CPU from the source
+//! itself for 2-7 ms in 3 of 101 takes, on two cores.
 
 use std::collections::VecDeque;
 use std::sync::mpsc::{channel, Receiver, Sender};
 use std::thread::JoinHandle;
 
 use crate::{DatasetError, FrameReader};
+
+/// Makes OpenCV run its operations on the thread that calls them, for the
+/// whole process (`cv::setNumThreads(1)`). Call it in a process whose
+/// frames a [`Prefetcher`] decodes: OpenCV's own worker threads (which the
+/// undistortion's `remap` would wake) run at the priority of whichever thread
+/// first used them, and when they were at the caller's they took the CPU from
+/// the source for up to 4-7 ms in 3 of 101 takes through a k1 = -0.2 lens.
+/// On the prefetch thread alone the undistorted decode takes 11 ms of the
+/// tick's 100 ms.
+pub fn decode_on_the_calling_thread() -> Result<(), DatasetError> {
+    opencv::core::set_num_threads(1).map_err(|e| DatasetError::OpenCv(e.message))
+}
+
+/// How much the prefetch thread lowers its priority (nice).
+pub const PREFETCH_NICE: i32 = 10;
+
+/// Lowers the calling thread's priority by `nice` (Linux nice values are
+/// per thread); a failure leaves it as it was.
+fn lower_this_thread(nice: i32) {
+    // SAFETY: gettid and setpriority on the calling thread only; no memory is passed.
+    unsafe {
+        let tid = libc::gettid();
+        let now = libc::getpriority(libc::PRIO_PROCESS, tid as libc::id_t);
+        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, (now + nice).min(19));
+    }
+}
 
 type Answer = (usize, Vec<u8>, Result<(), DatasetError>);
 
@@ -35,6 +66,7 @@ impl Prefetcher {
         let thread = std::thread::Builder::new()
             .name("frame-prefetch".into())
             .spawn(move || {
+                lower_this_thread(PREFETCH_NICE);
                 while let Ok((index, mut buf)) = work.recv() {
                     let result = reader.read(index, &mut buf);
                     if done.send((index, buf, result)).is_err() {

@@ -211,6 +211,13 @@ pub struct MavlinkConfig {
     /// Messages the sender may hold while the link is slow or down; the
     /// oldest is dropped (and counted) beyond it.
     pub queue: usize,
+    /// In realtime runs the bridge asks for SCHED_FIFO at this priority
+    /// (1-99; 0: stay at the normal time-sharing priority), so that an
+    /// estimate goes out the moment it is published instead of after
+    /// whichever stage holds the CPU. The bridge runs for a fraction of a
+    /// millisecond a tick. Without the privilege (CAP_SYS_NICE or an
+    /// RLIMIT_RTPRIO) it stays at the normal priority and says so.
+    pub realtime_priority: u8,
 }
 
 impl Default for MavlinkConfig {
@@ -223,9 +230,14 @@ impl Default for MavlinkConfig {
             fix_timeout_s: 3.0,
             rate_hz: 10.0,
             queue: 64,
+            realtime_priority: DEFAULT_MAVLINK_PRIORITY,
         }
     }
 }
+
+/// The MAVLink bridge's SCHED_FIFO priority unless the scenario sets one:
+/// low among real-time priorities (kernel threads and audio use 50 and up).
+pub const DEFAULT_MAVLINK_PRIORITY: u8 = 10;
 
 /// The message names `[mavlink] messages` accepts.
 pub const MAVLINK_MESSAGES: [&str; 2] = ["gps_input", "odometry"];
@@ -276,6 +288,12 @@ impl MavlinkConfig {
         )?;
         if !(1..=4096).contains(&self.queue) {
             bail!("mavlink.queue = {}: must be within 1..=4096", self.queue);
+        }
+        if self.realtime_priority > 99 {
+            bail!(
+                "mavlink.realtime_priority = {}: must be within 0..=99 (0: no real-time priority)",
+                self.realtime_priority
+            );
         }
         Ok(())
     }

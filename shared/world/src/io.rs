@@ -42,7 +42,14 @@ pub enum RasterFileError {
     },
 }
 
-/// Reads band 1 of a GeoTIFF (or any GDAL raster), converted to `T`.
+/// The most pixels a raster may have (2^30, 32768 x 32768): 4 GiB as the
+/// heights' f32, a sixth of this machine class's memory. A larger image is
+/// refused before anything is read, so a wrong file (or a whole country's
+/// orthophoto) gives an error rather than an out-of-memory kill.
+pub const MAX_RASTER_PIXELS: usize = 1 << 30;
+
+/// Reads band 1 of a GeoTIFF (or any GDAL raster), converted to `T`; refuses
+/// one of more than [`MAX_RASTER_PIXELS`].
 pub fn read_geotiff<T: GdalType + Copy>(path: &Path) -> Result<Raster<T>, RasterFileError> {
     if !path.exists() {
         return Err(RasterFileError::Missing { path: path.into() });
@@ -72,6 +79,14 @@ pub fn read_geotiff<T: GdalType + Copy>(path: &Path) -> Result<Raster<T>, Raster
     }
     let band = ds.rasterband(1).map_err(unreadable)?;
     let (width, height) = band.size();
+    if width.saturating_mul(height) > MAX_RASTER_PIXELS {
+        return Err(RasterFileError::Unsupported {
+            path: path.into(),
+            reason: format!(
+                "{width} x {height} pixels is more than {MAX_RASTER_PIXELS} (2^30): crop it to the flight's area (gdal_translate -projwin)"
+            ),
+        });
+    }
     let buffer = band.read_band_as::<T>().map_err(unreadable)?;
     let (_, data) = buffer.into_shape_and_vec();
     Ok(Raster {

@@ -144,3 +144,38 @@ fn mismatched_crs_or_extent_is_refused() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_raster_too_large_to_hold_is_refused_before_it_is_read() {
+    use gdal::raster::RasterCreationOptions;
+    use gdal::DriverManager;
+    // 40000 x 30000 = 1.2e9 pixels, over the 2^30 cap; sparse, so the file
+    // holds no tiles and costs nothing to make.
+    let dir = temp_dir("huge");
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("huge.tif");
+    let options = RasterCreationOptions::from_iter(["TILED=YES", "SPARSE_OK=TRUE", "BIGTIFF=YES"]);
+    {
+        let driver = DriverManager::get_driver_by_name("GTiff").unwrap();
+        let mut ds = driver
+            .create_with_band_type_with_options::<u8, _>(&path, 40_000, 30_000, 1, &options)
+            .unwrap();
+        ds.set_geo_transform(&[500_000.0, 1.0, 0.0, 5_800_000.0, 0.0, -1.0])
+            .unwrap();
+        ds.set_projection(
+            &gdal::spatial_ref::SpatialRef::from_epsg(32633)
+                .unwrap()
+                .to_wkt()
+                .unwrap(),
+        )
+        .unwrap();
+    }
+    assert!(std::fs::metadata(&path).unwrap().len() < 10_000_000);
+    let err = lodestar_world::read_geotiff::<u8>(&path).unwrap_err();
+    let text = err.to_string();
+    assert!(matches!(err, RasterFileError::Unsupported { .. }), "{text}");
+    assert!(
+        text.contains("huge.tif") && text.contains("40000 x 30000") && text.contains("crop"),
+        "{text}"
+    );
+}
