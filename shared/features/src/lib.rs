@@ -218,6 +218,9 @@ pub struct Detector {
     kind: DetectorKind,
     inner: Ptr<Feature2D>,
     max_features: usize,
+    /// The limit asked for at creation: a time budget moves the limit
+    /// below it, never above.
+    configured_features: usize,
     budget: Option<Duration>,
     spread: Option<Grid>,
     /// Time of the last extraction.
@@ -356,6 +359,7 @@ impl Detector {
             kind,
             inner: create(kind, max_features)?,
             max_features,
+            configured_features: max_features,
             budget: None,
             spread: None,
             last_time: Duration::ZERO,
@@ -500,7 +504,8 @@ impl Detector {
             if self.last_time > budget && self.max_features > 100 {
                 self.set_limit(self.max_features * 4 / 5)?;
             } else if self.last_time.as_secs_f64() < 0.7 * budget.as_secs_f64() {
-                self.set_limit(self.max_features * 11 / 10 + 1)?;
+                let grown = (self.max_features * 11 / 10 + 1).min(self.configured_features);
+                self.set_limit(grown)?;
             }
         }
         Ok(Features {
@@ -863,5 +868,44 @@ mod orb_position_tests {
             b >= a + 25 && ra < 5 && rb >= 20,
             "cells with points: plain {a}, spread {b} of 192; right half {ra} and {rb}"
         );
+    }
+}
+
+#[cfg(test)]
+mod budget_tests {
+    use super::{Detector, DetectorKind};
+    use std::time::Duration;
+
+    /// A 320x240 image of random-looking blocks: corners everywhere.
+    fn blocks() -> Vec<u8> {
+        (0..320 * 240)
+            .map(|i: usize| {
+                let (x, y) = (i % 320 / 8, i / 320 / 8);
+                ((x * 37 + y * 91 + x * y * 13) % 251) as u8
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_time_budget_lowers_the_limit_and_never_raises_it_past_the_configured_one() {
+        let image = blocks();
+        // A budget no frame can miss: the limit stays where it was set.
+        let mut roomy = Detector::new(DetectorKind::Orb, 500)
+            .unwrap()
+            .with_budget(Duration::from_secs(3600));
+        for _ in 0..5 {
+            roomy.detect(&image, 320, 240).unwrap();
+        }
+        assert_eq!(roomy.feature_limit(), 500);
+        // A budget every frame misses: 20% less a frame, down to about 100.
+        let mut tight = Detector::new(DetectorKind::Orb, 500)
+            .unwrap()
+            .with_budget(Duration::from_nanos(1));
+        tight.detect(&image, 320, 240).unwrap();
+        assert_eq!(tight.feature_limit(), 400);
+        for _ in 0..10 {
+            tight.detect(&image, 320, 240).unwrap();
+        }
+        assert!(tight.feature_limit() <= 100, "{}", tight.feature_limit());
     }
 }
