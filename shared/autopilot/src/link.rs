@@ -428,11 +428,14 @@ impl LinkThread {
                 }
                 match mavlink::connect::<MavMessage>(&self.address) {
                     Ok(c) => {
-                        self.update(|s| s.connects += 1);
+                        update(&self.stats, |s| s.connects += 1);
                         connection = Some(c);
                     }
                     Err(e) => {
-                        self.fail(format!("cannot connect to {}: {e}", self.address));
+                        fail(
+                            &self.stats,
+                            format!("cannot connect to {}: {e}", self.address),
+                        );
                         retry_at = Instant::now() + backoff;
                         backoff = (backoff * 2).min(BACKOFF_MAX);
                         self.dropped.fetch_add(1, Ordering::Relaxed);
@@ -449,10 +452,10 @@ impl LinkThread {
                 Ok(_) => {
                     let wire_ns = now_ns();
                     backoff = BACKOFF_MIN;
-                    self.update(|s| s.sent_one(&out, wire_ns));
+                    update(&self.stats, |s| s.sent_one(&out, wire_ns));
                 }
                 Err(e) => {
-                    self.fail(format!("cannot send to {}: {e}", self.address));
+                    fail(&self.stats, format!("cannot send to {}: {e}", self.address));
                     connection = None;
                     retry_at = Instant::now() + backoff;
                     backoff = (backoff * 2).min(BACKOFF_MAX);
@@ -460,14 +463,6 @@ impl LinkThread {
                 }
             }
         }
-    }
-
-    fn update(&self, f: impl FnOnce(&mut LinkStats)) {
-        update(&self.stats, f);
-    }
-
-    fn fail(&self, what: String) {
-        fail(&self.stats, what);
     }
 }
 
@@ -516,21 +511,32 @@ mod tests {
         link.stats()
     }
 
-    #[test]
-    fn udp_messages_arrive_with_our_ids() {
+    /// A UDP socket on a loopback port, waiting at most 5 s per datagram.
+    fn udp_peer() -> (UdpSocket, u16) {
         let peer = UdpSocket::bind("127.0.0.1:0").unwrap();
         peer.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
         let port = peer.local_addr().unwrap().port();
+        (peer, port)
+    }
+
+    /// The next datagram `peer` receives, parsed as one MAVLink frame.
+    fn receive(peer: &UdpSocket) -> (MavHeader, MavMessage) {
+        let mut buf = [0u8; 300];
+        let n = peer.recv(&mut buf).unwrap();
+        let mut reader = mavlink::MavlinkReader::new(&buf[..n]);
+        reader.read_any_message::<MavMessage>().unwrap()
+    }
+
+    #[test]
+    fn udp_messages_arrive_with_our_ids() {
+        let (peer, port) = udp_peer();
         let mut link = Link::open(&format!("udpout:127.0.0.1:{port}"), 42, 197, 8);
         assert!(matches!(link.path, Path::Datagram(_)), "an IP: no thread");
         for _ in 0..3 {
             link.send(hb());
         }
-        let mut buf = [0u8; 300];
         for sequence in 0..3 {
-            let n = peer.recv(&mut buf).unwrap();
-            let mut reader = mavlink::MavlinkReader::new(&buf[..n]);
-            let (header, msg) = reader.read_any_message::<MavMessage>().unwrap();
+            let (header, msg) = receive(&peer);
             assert_eq!(
                 (header.system_id, header.component_id, header.sequence),
                 (42, 197, sequence)
@@ -544,16 +550,11 @@ mod tests {
 
     #[test]
     fn a_udp_link_to_a_host_name_sends_through_its_thread() {
-        let peer = UdpSocket::bind("127.0.0.1:0").unwrap();
-        peer.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-        let port = peer.local_addr().unwrap().port();
+        let (peer, port) = udp_peer();
         let mut link = Link::open(&format!("udpout:localhost:{port}"), 42, 197, 8);
         assert!(matches!(link.path, Path::Queued(_)), "a lookup may block");
         link.send(hb());
-        let mut buf = [0u8; 300];
-        let n = peer.recv(&mut buf).unwrap();
-        let mut reader = mavlink::MavlinkReader::new(&buf[..n]);
-        let (header, _) = reader.read_any_message::<MavMessage>().unwrap();
+        let (header, _) = receive(&peer);
         assert_eq!((header.system_id, header.component_id), (42, 197));
         assert_eq!(wait_for(&link, |s| s.sent[0] == 1).sent[0], 1);
     }
