@@ -269,6 +269,7 @@ fn absurd_scenarios_are_refused_naming_the_field() {
             "waypoints[1][2]",
         ),
         ("pixel_sigma = 0", "pixel_sigma"),
+        ("[scheduling]\npkf = 120", "scheduling.pkf"),
     ];
     for (i, (line, field)) in cases.iter().enumerate() {
         let path = dir.join(format!("bad{i}.toml"));

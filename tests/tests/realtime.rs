@@ -12,7 +12,7 @@ use lodestar_messages::Truth;
 use lodestar_stage::metrics::Metrics;
 use lodestar_stage::{now_ns, Bus, Topic};
 use lodestar_tests::binary;
-use lodestar_tests::flight::{default_scenario, num, report, run_name, scratch, succeed};
+use lodestar_tests::flight::{default_scenario_with, num, report, run_name, scratch, succeed};
 
 /// The pid of the stage process `binary` of the run writing into `out`
 /// (stages are started as `BINARY --config OUT/pipeline.json ...`).
@@ -42,7 +42,12 @@ fn stage_pid(binary_name: &str, out: &Path) -> Option<i32> {
 #[test]
 fn late_fixes_are_predicted_through_and_a_killed_source_catches_up() {
     let dir = scratch("realtime");
-    let scenario = default_scenario(&dir);
+    // The stages between a frame and its command at real-time priorities
+    // (not the default), the source's render threads beneath them.
+    let scenario = default_scenario_with(
+        &dir,
+        "[scheduling]\nsource = 5\nransac = 40\npkf = 45\ncontrol = 50\n",
+    );
     let out = dir.join("out");
     let run = run_name("realtime");
     let seconds = 16.0; // 161 ticks of 0.1 s
@@ -122,6 +127,26 @@ fn late_fixes_are_predicted_through_and_a_killed_source_catches_up() {
     assert!(
         num(&timely["published_without_fix"]) >= num(&timely["fix_timeouts"]),
         "{timely}"
+    );
+    // Every instance, the restarted source's too, ran under the class
+    // `[scheduling]` gives its stage in realtime, or says why it could not.
+    for (stage, priority) in [("source", 5), ("ransac", 40), ("pkf", 45), ("control", 50)] {
+        let got = r["stages"][stage]["scheduling"]
+            .as_array()
+            .expect("scheduling");
+        assert!(!got.is_empty(), "{stage}: {got:?}");
+        for g in got {
+            let g = g.as_str().unwrap();
+            assert!(
+                g == format!("fifo {priority}")
+                    || g.starts_with(&format!("other (SCHED_FIFO {priority} refused")),
+                "{stage}: {g}"
+            );
+        }
+    }
+    assert_eq!(
+        r["stages"]["features"]["scheduling"],
+        serde_json::json!(["other"])
     );
     // And the flight stayed on course: the whole-route lockstep bound of
     // the pipeline test (12 m, 1.5x the 8.4 m measured there).

@@ -8,7 +8,13 @@
 //!
 //! Measured (seed 1, 2026-12-15): 700 of 701 frames outside the clouds gave
 //! a fix within 100 m; observed position RMSE 14.2 m; ANEES 0.80. Under a
-//! minute on a quiet machine including the import and the map build.
+//! minute on a quiet machine including the import and the map build. With
+//! ORB's points at their pixel's centre, spread over the frame, and
+//! matched coarse to fine (2026-12-17): all 701 frames fixed, RMSE 6.97 m,
+//! ANEES 0.51. The fixes of these 70 s are better than the route's as a
+//! whole (11-12 m), so the one noise factor the scenario sets leaves the
+//! covariance conservative here and honest over the route (issue 13 puts a
+//! model in its place).
 
 use std::process::Command;
 

@@ -120,6 +120,8 @@ pub fn build(
             "instances": m.records.len(),
             "rejections": rejections,
             "extra": m.records.iter().map(|r| json!({"instance": r.instance, "figures": r.extra})).collect::<Vec<_>>(),
+            // Per instance, the class it ran under (lodestar_stage::scheduling).
+            "scheduling": m.records.iter().filter_map(|r| r.extra.get("scheduling").and_then(Value::as_str)).collect::<Vec<_>>(),
         });
         if name == "source" {
             // The source's misses are the commands that were late for their tick.

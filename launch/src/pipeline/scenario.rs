@@ -44,6 +44,10 @@ pub struct ScenarioFile {
     pub match_resolution: Option<bool>,
     /// Grid the frame's points are spread over, columns and rows.
     pub feature_grid: Option<[usize; 2]>,
+    /// Guided matching coarse to fine.
+    pub coarse_to_fine: Option<bool>,
+    /// The stages' SCHED_FIFO priorities in realtime runs.
+    pub scheduling: Option<lodestar_stage::StagePriorities>,
     /// Pixel noise, px.
     pub pixel_sigma: Option<f64>,
     /// Map landmark errors, m.
@@ -115,6 +119,7 @@ pub fn default_config() -> PipelineConfig {
         max_features: 1500,
         match_resolution: true,
         feature_grid: lodestar_stage::config::default_feature_grid(),
+        coarse_to_fine: false,
         pixel_sigma: 1.5,
         // Template features lifted through a 2 m DEM: about a pixel of the
         // 2 m template horizontally, the DEM's interpolation error vertically.
@@ -132,6 +137,7 @@ pub fn default_config() -> PipelineConfig {
         record: None,
         mavlink: None,
         foxglove: None,
+        scheduling: Default::default(),
     }
 }
 
@@ -164,6 +170,7 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
         max_features,
         match_resolution,
         feature_grid,
+        coarse_to_fine,
         pixel_sigma,
         landmark_sigma,
         max_bearings,
@@ -172,7 +179,8 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
         pkf_form,
         render_threads,
         camera,
-        min_height_agl
+        min_height_agl,
+        scheduling
     );
     c.validate()
         .with_context(|| format!("scenario {}", path.display()))?;

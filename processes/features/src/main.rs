@@ -6,11 +6,13 @@
 //! overwritten before this stage got to it is counted as dropped.
 
 use anyhow::{bail, Context as _, Result};
+use hdrhistogram::Histogram;
 use lodestar_features::{Detector, DetectorKind, Grid};
 use lodestar_geometry::PinholeCamera;
 use lodestar_mapdb::{match_frame, match_frame_guided, FrameMatchOptions, MapDatabase};
 use lodestar_messages::{CorrespondenceMsg, EstimateMsg, Matches, Stamp, MAX_CORRESPONDENCES};
 use lodestar_stage::bus::FrameInput;
+use lodestar_stage::clock::thread_cpu_ns;
 use lodestar_stage::prior::{pose_prior, Guide};
 use lodestar_stage::{
     main_of, now_ns, Context, Flow, FrameSequence, Harness, Input, Output, Stage, TickWindow, Topic,
@@ -38,6 +40,48 @@ struct Features {
     unguided: u64,
     /// Sum and count of the detection scales, for their mean.
     scales: (f64, u64),
+    /// Wall and CPU time of detection and of matching, per frame.
+    phases: Phases,
+}
+
+/// Per-frame times of the stage's two phases: wall time (what the deadline
+/// sees) and this thread's CPU time (what the work costs; the difference is
+/// time spent preempted or waiting on OpenCV's workers).
+struct Phases {
+    detect_wall: Histogram<u64>,
+    detect_cpu: Histogram<u64>,
+    match_wall: Histogram<u64>,
+    match_cpu: Histogram<u64>,
+}
+
+impl Phases {
+    fn new() -> Self {
+        let h = || Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("histogram bounds");
+        Self {
+            detect_wall: h(),
+            detect_cpu: h(),
+            match_wall: h(),
+            match_cpu: h(),
+        }
+    }
+
+    fn json(&self) -> serde_json::Value {
+        let ms = |h: &Histogram<u64>| {
+            serde_json::json!({
+                "p50_ms": h.value_at_quantile(0.5) as f64 / 1e6,
+                "p90_ms": h.value_at_quantile(0.9) as f64 / 1e6,
+                "p99_ms": h.value_at_quantile(0.99) as f64 / 1e6,
+                "max_ms": h.max() as f64 / 1e6,
+                "mean_ms": h.mean() / 1e6,
+            })
+        };
+        serde_json::json!({
+            "detect_wall": ms(&self.detect_wall),
+            "detect_cpu": ms(&self.detect_cpu),
+            "match_wall": ms(&self.match_wall),
+            "match_cpu": ms(&self.match_cpu),
+        })
+    }
 }
 
 impl Features {
@@ -74,7 +118,14 @@ impl Features {
             template_gsd: world.template.geo.pixel,
             world,
             match_resolution: config.match_resolution,
-            options: FrameMatchOptions::default(),
+            options: FrameMatchOptions {
+                coarse_features: if config.coarse_to_fine {
+                    lodestar_mapdb::matching::COARSE_FEATURES
+                } else {
+                    0
+                },
+                ..Default::default()
+            },
             frames: bus.frame_input()?,
             estimates: bus.input(Topic::Estimates, 8)?,
             out: bus.output(Topic::Matches)?,
@@ -83,6 +134,7 @@ impl Features {
             window: TickWindow::new(&config),
             unguided: 0,
             scales: (0.0, 0),
+            phases: Phases::new(),
         })
     }
 }
@@ -121,10 +173,17 @@ impl Stage for Features {
             _ => 1.0,
         };
         self.scales = (self.scales.0 + scale, self.scales.1 + 1);
+        let (wall0, cpu0) = (now_ns(), thread_cpu_ns());
+        let phases = &mut self.phases;
         let found = self
             .detector
             .detect_scaled(frame.payload(), size.0, size.1, scale)
             .and_then(|features| {
+                let (wall1, cpu1) = (now_ns(), thread_cpu_ns());
+                let _ = phases
+                    .detect_wall
+                    .record(wall1.saturating_sub(wall0).max(1));
+                let _ = phases.detect_cpu.record(cpu1.saturating_sub(cpu0).max(1));
                 let correspondences = match &prior {
                     Some(p) => match_frame_guided(
                         &self.map,
@@ -137,6 +196,12 @@ impl Stage for Features {
                     )?,
                     None => match_frame(&self.map, &features, None, &self.options)?,
                 };
+                let _ = phases
+                    .match_wall
+                    .record(now_ns().saturating_sub(wall1).max(1));
+                let _ = phases
+                    .match_cpu
+                    .record(thread_cpu_ns().saturating_sub(cpu1).max(1));
                 Ok(lodestar_mapdb::FrameMatches {
                     features: features.len(),
                     correspondences,
@@ -193,7 +258,11 @@ impl Stage for Features {
 
     fn extra(&self) -> serde_json::Value {
         let mean_scale = self.scales.0 / self.scales.1.max(1) as f64;
-        serde_json::json!({"unguided_frames": self.unguided, "mean_detection_scale": mean_scale})
+        serde_json::json!({
+            "unguided_frames": self.unguided,
+            "mean_detection_scale": mean_scale,
+            "phases": self.phases.json(),
+        })
     }
 }
 

@@ -27,8 +27,6 @@ use sinks::{Item, Outlet, SinkSettings};
 const STATS_NS: u64 = 1_000_000_000;
 /// Frames' matches and truths kept to pair with a later fix or estimate.
 const PAIRING: usize = 16;
-/// The CPU priority the bridge lowers itself by (nice): the stages come first.
-const NICE: i32 = 10;
 
 /// The newest ticks handled per kind; `None` before the first.
 #[derive(Clone, Copy, Debug, Default)]
@@ -284,12 +282,6 @@ fn keep_recent<T>(recent: &mut VecDeque<T>, item: T) {
 
 fn main() {
     main_of("foxglove", |h| {
-        if h.config().mode == lodestar_stage::Mode::Realtime {
-            // Before any thread starts, so that every thread inherits it. In
-            // lockstep nothing is late, and the recording wants every tick.
-            // SAFETY: nice(2) on this process only; it fails harmlessly.
-            unsafe { libc::nice(NICE) };
-        }
         let standby = h.standby();
         Bridge::new(h, standby)
     });

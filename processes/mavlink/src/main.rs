@@ -3,10 +3,11 @@
 //! GPS_INPUT and/or ODOMETRY, a HEARTBEAT every second; fixes tell it whether
 //! the filter's position is fixed (3D) or coasting. It only reads the bus:
 //! nothing in the pipeline waits on it, and its link never blocks its loop.
-//! In realtime runs it asks for SCHED_FIFO (`[mavlink] realtime_priority`):
-//! its work is a fraction of a millisecond a tick, and at the stages'
-//! priority an estimate waited behind them for the CPU (estimate to wire
-//! p99 1.6 ms on two cores).
+//! In realtime runs its harness asks for SCHED_FIFO (`[mavlink]
+//! realtime_priority`, see `lodestar_stage::scheduling`): its work is a
+//! fraction of a millisecond a tick, and on the normal scheduler an estimate
+//! waited behind the stages for the CPU (estimate to wire p99 1.6 ms on two
+//! cores).
 
 use std::time::Duration;
 
@@ -23,8 +24,6 @@ const HEARTBEAT_NS: u64 = 1_000_000_000;
 
 struct Bridge {
     settings: MavlinkConfig,
-    /// The scheduling the bridge runs under, for the report.
-    scheduling: String,
     dt: f64,
     every: u64,
     encoder: Encoder,
@@ -39,7 +38,7 @@ struct Bridge {
 }
 
 impl Bridge {
-    fn new(h: &mut Harness, scheduling: String) -> Result<Self> {
+    fn new(h: &mut Harness) -> Result<Self> {
         let config = h.config().clone();
         let settings = config
             .mavlink
@@ -59,7 +58,6 @@ impl Bridge {
             every: settings.every_ticks(config.dt),
             dt: config.dt,
             settings,
-            scheduling,
             encoder: Encoder::new(geo),
             link,
             estimates: bus.input(Topic::Estimates, 64)?,
@@ -176,48 +174,10 @@ impl Stage for Bridge {
     fn refresh(&self) {}
 
     fn extra(&self) -> serde_json::Value {
-        let mut figures = self.link.stats_json();
-        figures["scheduling"] = self.scheduling.clone().into();
-        figures
-    }
-}
-
-/// Asks for SCHED_FIFO at `priority` for this thread and the threads it
-/// starts later (they inherit it); says what it got: `fifo N`, or `other`
-/// with the reason.
-fn real_time_priority(priority: u8) -> String {
-    if priority == 0 {
-        return "other (mavlink.realtime_priority = 0)".into();
-    }
-    let param = libc::sched_param {
-        sched_priority: priority.into(),
-    };
-    // SAFETY: sched_setscheduler on the calling thread (pid 0) with a valid sched_param.
-    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
-        format!("fifo {priority}")
-    } else {
-        let why = std::io::Error::last_os_error();
-        eprintln!(
-            "lodestar-mavlink: SCHED_FIFO {priority} refused ({why}); sending at the normal priority (CAP_SYS_NICE or `ulimit -r {priority}` allows it)"
-        );
-        format!("other (SCHED_FIFO {priority} refused: {why})")
+        self.link.stats_json()
     }
 }
 
 fn main() {
-    main_of("mavlink", |h| {
-        let priority = h
-            .config()
-            .mavlink
-            .as_ref()
-            .map_or(0, |m| m.realtime_priority);
-        // Before the link's thread starts, so that it inherits it; in
-        // lockstep nothing is late.
-        let scheduling = if h.config().mode == lodestar_stage::Mode::Realtime {
-            real_time_priority(priority)
-        } else {
-            "other (lockstep)".into()
-        };
-        Bridge::new(h, scheduling)
-    });
+    main_of("mavlink", Bridge::new);
 }

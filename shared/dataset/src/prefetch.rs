@@ -31,11 +31,15 @@ pub fn decode_on_the_calling_thread() -> Result<(), DatasetError> {
 /// How much the prefetch thread lowers its priority (nice).
 pub const PREFETCH_NICE: i32 = 10;
 
-/// Lowers the calling thread's priority by `nice` (Linux nice values are
-/// per thread); a failure leaves it as it was.
+/// Puts the calling thread on the normal scheduler (it inherits the source
+/// stage's SCHED_FIFO in realtime runs) and lowers its priority by `nice`
+/// (Linux nice values are per thread); a failure leaves it as it was.
 fn lower_this_thread(nice: i32) {
-    // SAFETY: gettid and setpriority on the calling thread only; no memory is passed.
+    let normal = libc::sched_param { sched_priority: 0 };
+    // SAFETY: sched_setscheduler, gettid and setpriority on the calling
+    // thread only; the one pointer passed is to a valid sched_param.
     unsafe {
+        libc::sched_setscheduler(0, libc::SCHED_OTHER, &normal);
         let tid = libc::gettid();
         let now = libc::getpriority(libc::PRIO_PROCESS, tid as libc::id_t);
         libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, (now + nice).min(19));

@@ -618,6 +618,48 @@ pub fn match_descriptors(
     Ok(out)
 }
 
+/// The input samples each output sample of a 1-D area resampling covers:
+/// `per` consecutive ones from a first, with weights summing to one
+/// (unused taps weigh nothing).
+struct Taps {
+    per: usize,
+    first: Vec<usize>,
+    weights: Vec<f32>,
+}
+
+impl Taps {
+    fn new(n_in: usize, n_out: usize) -> Self {
+        let step = n_in as f64 / n_out as f64;
+        // An output spans `step` inputs and straddles at most one more.
+        let per = step.ceil() as usize + 1;
+        let mut taps = Self {
+            per,
+            first: Vec::with_capacity(n_out),
+            weights: vec![0.0; n_out * per],
+        };
+        for o in 0..n_out {
+            let (a, b) = (o as f64 * step, (o + 1) as f64 * step);
+            let first = a.floor() as usize;
+            let w = &mut taps.weights[o * per..(o + 1) * per];
+            let mut i = first;
+            while (i as f64) < b && i < n_in && i - first < per {
+                let cover = (b.min(i as f64 + 1.0) - a.max(i as f64)) / step;
+                w[i - first] = cover.max(0.0) as f32;
+                i += 1;
+            }
+            taps.first.push(first);
+        }
+        taps
+    }
+
+    fn of(&self, o: usize) -> (usize, &[f32]) {
+        (
+            self.first[o],
+            &self.weights[o * self.per..(o + 1) * self.per],
+        )
+    }
+}
+
 /// Shrinks an 8-bit gray image by `scale` (0 < scale <= 1) with area
 /// averaging: every output pixel is the mean of the input area it covers,
 /// partial pixels weighted by their covered fraction. Returns the image and
@@ -638,39 +680,34 @@ pub fn downscale(
     }
     let w = ((width as f64 * scale).round() as usize).max(1);
     let h = ((height as f64 * scale).round() as usize).max(1);
-    // Per output index: the input indices it covers and their weights.
-    let spans = |n_in: usize, n_out: usize| -> Vec<Vec<(usize, f32)>> {
-        let step = n_in as f64 / n_out as f64;
-        (0..n_out)
-            .map(|o| {
-                let (a, b) = (o as f64 * step, (o + 1) as f64 * step);
-                let mut v = Vec::new();
-                let mut i = a.floor() as usize;
-                while (i as f64) < b && i < n_in {
-                    let cover = (b.min(i as f64 + 1.0) - a.max(i as f64)) / step;
-                    if cover > 0.0 {
-                        v.push((i, cover as f32));
-                    }
-                    i += 1;
-                }
-                v
-            })
-            .collect()
-    };
-    let (cols, rows) = (spans(width, w), spans(height, h));
+    let (cols, rows) = (Taps::new(width, w), Taps::new(height, h));
     // Columns first, into f32 rows, then rows.
     let mut tmp = vec![0f32; w * height];
-    for y in 0..height {
-        let src = &image[y * width..(y + 1) * width];
-        for (x, span) in cols.iter().enumerate() {
-            tmp[y * w + x] = span.iter().map(|&(i, c)| src[i] as f32 * c).sum();
+    for (src, dst) in image.chunks_exact(width).zip(tmp.chunks_exact_mut(w)) {
+        for (x, d) in dst.iter_mut().enumerate() {
+            let (first, weights) = cols.of(x);
+            let mut v = 0.0;
+            for (k, &c) in weights.iter().enumerate() {
+                v += src[(first + k).min(width - 1)] as f32 * c;
+            }
+            *d = v;
         }
     }
     let mut out = vec![0u8; w * h];
-    for (y, span) in rows.iter().enumerate() {
-        for x in 0..w {
-            let v: f32 = span.iter().map(|&(i, c)| tmp[i * w + x] * c).sum();
-            out[y * w + x] = v.round().clamp(0.0, 255.0) as u8;
+    let mut row = vec![0f32; w];
+    for (y, dst) in out.chunks_exact_mut(w).enumerate() {
+        let (first, weights) = rows.of(y);
+        row.fill(0.0);
+        for (k, &c) in weights.iter().enumerate() {
+            let src = &tmp[(first + k).min(height - 1) * w..][..w];
+            for (r, &t) in row.iter_mut().zip(src) {
+                *r += t * c;
+            }
+        }
+        for (d, &v) in dst.iter_mut().zip(&row) {
+            // Half away from zero, as `f32::round` (v >= 0; the difference is exact).
+            let whole = v.min(255.0) as u32;
+            *d = (whole + (v - whole as f32 >= 0.5) as u32).min(255) as u8;
         }
     }
     Ok((out, w, h))
@@ -707,6 +744,46 @@ mod downscale_tests {
         // Area weights keep the mean (up to f32 weight rounding); rounding
         // each output pixel to an integer moves it by at most 0.5.
         assert!((mean(&small) - mean(&image)).abs() < 1.0);
+    }
+
+    /// The direct definition, output pixel by output pixel: the covered
+    /// input area's weighted sum, rows of columns, rounded half away.
+    fn direct(image: &[u8], width: usize, height: usize, w: usize, h: usize) -> Vec<u8> {
+        let spans = |n_in: usize, n_out: usize, o: usize| {
+            let step = n_in as f64 / n_out as f64;
+            let (a, b) = (o as f64 * step, (o + 1) as f64 * step);
+            (a.floor() as usize..n_in)
+                .take_while(|&i| (i as f64) < b)
+                .map(|i| (i, ((b.min(i as f64 + 1.0) - a.max(i as f64)) / step) as f32))
+                .collect::<Vec<_>>()
+        };
+        let mut out = vec![0u8; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let v: f32 = spans(height, h, y)
+                    .iter()
+                    .map(|&(r, cr)| {
+                        let row: f32 = spans(width, w, x)
+                            .iter()
+                            .map(|&(c, cc)| image[r * width + c] as f32 * cc)
+                            .sum();
+                        row * cr
+                    })
+                    .sum();
+                out[y * w + x] = v.round().clamp(0.0, 255.0) as u8;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn every_scale_gives_the_direct_area_average_exactly() {
+        let (w, h) = (97, 61);
+        let image: Vec<u8> = (0..w * h).map(|i| ((i * 89 + i / 7) % 256) as u8).collect();
+        for scale in [0.917, 0.75, 0.5, 0.4, 0.33, 0.1] {
+            let (small, sw, sh) = downscale(&image, w, h, scale).unwrap();
+            assert_eq!(small, direct(&image, w, h, sw, sh), "scale {scale}");
+        }
     }
 }
 

@@ -28,6 +28,7 @@
 //! says which.
 #![deny(missing_docs)]
 
+pub mod alignment;
 mod database;
 mod file;
 pub mod matching;

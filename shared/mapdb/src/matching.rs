@@ -9,6 +9,15 @@
 //! on 64-bit words, L2 on floats); that is both narrower and far cheaper
 //! than a brute-force pass over the footprint. Without a prior,
 //! [`match_frame`] searches the whole map (or an area) by brute force.
+//!
+//! The prior's window is wide when its heading is uncertain (the heading a
+//! velocity estimate gives is off by a few degrees: 76-120 px on the
+//! Sentinel-2 route, where each feature then met 1400-3300 landmarks).
+//! Coarse to fine ([`FrameMatchOptions::coarse_features`]) matches the
+//! strongest features in that window first, fits the image-plane shift,
+//! turn and scale their matches agree on ([`crate::alignment`]), and then
+//! searches for every feature within a few pixels of where that puts each
+//! landmark.
 
 use lodestar_features::{
     match_descriptors, DescriptorFamily, Detector, FeatureError, Features, MatchOptions,
@@ -17,6 +26,7 @@ use lodestar_geometry::{PinholeCamera, PosePrior};
 use nalgebra::{Vector2, Vector3};
 use opencv::prelude::*;
 
+use crate::alignment::{align, Pair};
 use crate::database::{Area, MapDatabase};
 
 /// One 2D-3D correspondence for the pose stage.
@@ -34,11 +44,16 @@ pub struct Correspondence {
     pub ratio: f32,
 }
 
-/// Settings of frame-to-map matching.
+/// Settings of frame-to-map matching; the default matches in one pass
+/// (coarse to fine is the scenario's choice, `coarse_to_fine`).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct FrameMatchOptions {
     /// Ratio test and mutual check.
     pub descriptors: MatchOptions,
+    /// Guided matching: the strongest features are matched first, this many
+    /// at a time, until their matches align the prior (0: all features in
+    /// the prior's window, one pass).
+    pub coarse_features: usize,
 }
 
 /// The ground area a frame can see: the image corners' rays cut by the
@@ -177,6 +192,13 @@ fn l2(a: &[f32], b: &[f32]) -> f32 {
 /// (see the module doc): ratio test among those candidates and, with
 /// `options.descriptors.mutual`, the landmark's own best feature must be the
 /// same. `heights` is the terrain's lowest and highest height.
+///
+/// Coarse to fine (`options.coarse_features` > 0): the strongest features
+/// are matched first in the prior's window; the image-plane similarity those
+/// matches agree on ([`crate::alignment`]) moves every predicted landmark to
+/// where the frame shows it, and then all features are matched in a window
+/// a few pixels wide around the moved predictions. When the coarse matches
+/// agree on nothing, every feature is matched in the prior's window.
 pub fn match_frame_guided(
     map: &MapDatabase,
     features: &Features,
@@ -195,19 +217,8 @@ pub fn match_frame_guided(
     let Some(area) = footprint(camera, size, Some(prior), heights) else {
         return match_frame(map, features, None, options);
     };
-    let radius = guided_radius(camera, prior, heights.1, 8.0);
+    let radius = guided_radius(camera, prior, heights.1, KEYPOINT_SLACK_PX);
     let (w, h) = (size.0 as f64, size.1 as f64);
-    // Landmarks of the footprint at their predicted pixels, bucketed in cells of `radius`.
-    let cell = radius.max(8.0);
-    let (gx, gy) = (
-        ((w + 2.0 * radius) / cell).ceil() as usize + 1,
-        ((h + 2.0 * radius) / cell).ceil() as usize + 1,
-    );
-    let cell_of = |p: &Vector2<f64>| {
-        let cx = ((p.x + radius) / cell).floor() as isize;
-        let cy = ((p.y + radius) / cell).floor() as isize;
-        (cx, cy)
-    };
     let mut predicted: Vec<(usize, Vector2<f64>)> = Vec::new();
     for i in map.candidates(&area) {
         if let Some(c) = camera.project(&prior.pose, &map.landmarks[i].position) {
@@ -216,108 +227,297 @@ pub fn match_frame_guided(
             }
         }
     }
-    let mut starts = vec![0usize; gx * gy + 1];
-    for (_, c) in &predicted {
-        let (cx, cy) = cell_of(c);
-        starts[cy as usize * gx + cx as usize + 1] += 1;
-    }
-    for k in 1..starts.len() {
-        starts[k] += starts[k - 1];
-    }
-    let mut fill = starts.clone();
-    let mut bucketed = vec![0usize; predicted.len()];
-    for (k, (_, c)) in predicted.iter().enumerate() {
-        let (cx, cy) = cell_of(c);
-        let slot = &mut fill[cy as usize * gx + cx as usize];
-        bucketed[*slot] = k;
-        *slot += 1;
-    }
-
-    let family = map.family();
-    let bytes = family.bytes();
-    let frame_bytes = features.descriptors.data_bytes()?;
-    let use_floats = family == DescriptorFamily::Sift;
-    // SIFT descriptors as floats, converted only for the predicted landmarks
-    // (row k belongs to predicted[k]), not for the whole map on every frame.
-    let (predicted_floats, frame_floats): (Vec<f32>, &[f32]) = if use_floats {
-        let floats = predicted
-            .iter()
-            .flat_map(|&(landmark, _)| {
-                map.descriptors[landmark * bytes..(landmark + 1) * bytes].chunks_exact(4)
-            })
-            .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
-            .collect();
-        (floats, features.descriptors.data_typed::<f32>()?)
-    } else {
-        (Vec::new(), &[])
-    };
-    let distance = |feature: usize, k: usize| -> f32 {
-        if use_floats {
-            l2(
-                &frame_floats[feature * 128..(feature + 1) * 128],
-                &predicted_floats[k * 128..(k + 1) * 128],
-            )
-        } else {
-            let landmark = predicted[k].0;
-            hamming(
-                &frame_bytes[feature * bytes..(feature + 1) * bytes],
-                &map.descriptors[landmark * bytes..(landmark + 1) * bytes],
-            ) as f32
-        }
-    };
-
-    let r2 = radius * radius;
-    // Per feature: best and second best; per predicted landmark: best feature.
-    let mut best_feature_of: Vec<(f32, usize)> = vec![(f32::INFINITY, usize::MAX); predicted.len()];
-    let mut per_feature: Vec<(f32, f32, usize)> =
-        vec![(f32::INFINITY, f32::INFINITY, usize::MAX); features.len()];
-    for (fi, p) in features.points.iter().enumerate() {
-        let (cx, cy) = cell_of(p);
-        for yy in (cy - 1).max(0)..=(cy + 1).min(gy as isize - 1) {
-            for xx in (cx - 1).max(0)..=(cx + 1).min(gx as isize - 1) {
-                let c = yy as usize * gx + xx as usize;
-                for &k in &bucketed[starts[c]..starts[c + 1]] {
-                    if (predicted[k].1 - p).norm_squared() > r2 {
-                        continue;
-                    }
-                    let d = distance(fi, k);
-                    let entry = &mut per_feature[fi];
-                    if d < entry.0 {
-                        *entry = (d, entry.0, k);
-                    } else if d < entry.1 {
-                        entry.1 = d;
-                    }
-                    if d < best_feature_of[k].0 {
-                        best_feature_of[k] = (d, fi);
-                    }
-                }
+    let descriptors = Descriptors::new(map, features, &predicted)?;
+    let all: Vec<usize> = (0..features.len()).collect();
+    let wide = Buckets::new(&predicted, size, radius);
+    let mut scan = Scan::new(features.len(), predicted.len());
+    let batch = options.coarse_features;
+    let mut aligned = None;
+    if batch > 0 && features.len() > batch {
+        // The strongest features first, by detector response, a batch at a
+        // time until enough have matched to align the prediction.
+        let mut strongest = all.clone();
+        strongest.sort_by(|&a, &b| features.responses[b].total_cmp(&features.responses[a]));
+        let centre = Vector2::new(camera.cx, camera.cy);
+        for chunk in strongest.chunks(batch) {
+            wide.scan(features, chunk, &descriptors, &mut scan);
+            let found = scan.matches(options);
+            if found.len() < COARSE_PAIRS && scan.scanned.len() < features.len() {
+                continue;
+            }
+            let pairs: Vec<Pair> = found
+                .iter()
+                .map(|m| (predicted[m.k].1, features.points[m.feature]))
+                .collect();
+            aligned = align(centre, &pairs, ALIGN_THRESHOLD_PX, ALIGN_MIN_INLIERS);
+            if aligned.is_some() {
+                break;
             }
         }
     }
-    let ratio = options.descriptors.ratio;
-    let mut out = Vec::new();
-    for (fi, &(d1, d2, k)) in per_feature.iter().enumerate() {
-        // d1 >= ratio * d2 fails the ratio test (an infinite d2, a lone candidate, passes).
-        if k == usize::MAX || d1 >= ratio * d2 {
-            continue;
+    let found = match aligned {
+        Some(a) => {
+            let moved: Vec<(usize, Vector2<f64>)> = predicted
+                .iter()
+                .map(|&(i, c)| (i, a.similarity.apply(&c)))
+                .collect();
+            let fine_radius = (3.0 * a.rms_px).max(ALIGN_THRESHOLD_PX) + KEYPOINT_SLACK_PX;
+            let fine = Buckets::new(&moved, size, fine_radius.min(radius));
+            let mut scan = Scan::new(features.len(), moved.len());
+            fine.scan(features, &all, &descriptors, &mut scan);
+            scan.matches(options)
         }
-        if options.descriptors.mutual && best_feature_of[k].1 != fi {
-            continue;
+        None => {
+            // Unaligned: every feature in the prior's window (those not yet scanned).
+            let rest: Vec<usize> = all.iter().copied().filter(|&f| !scan.seen[f]).collect();
+            wide.scan(features, &rest, &descriptors, &mut scan);
+            scan.matches(options)
         }
-        let index = predicted[k].0;
-        out.push(Correspondence {
-            pixel: features.points[fi],
-            landmark: map.landmarks[index].position,
-            landmark_index: index,
-            distance: d1,
-            ratio: if d2.is_finite() && d2 > 0.0 {
-                d1 / d2
-            } else {
-                0.0
-            },
-        });
+    };
+    let landmark_of = |k: usize| predicted[k].0;
+    Ok(found
+        .into_iter()
+        .map(|m| {
+            let index = landmark_of(m.k);
+            Correspondence {
+                pixel: features.points[m.feature],
+                landmark: map.landmarks[index].position,
+                landmark_index: index,
+                distance: m.d1,
+                ratio: if m.d2.is_finite() && m.d2 > 0.0 {
+                    m.d1 / m.d2
+                } else {
+                    0.0
+                },
+            }
+        })
+        .collect())
+}
+
+/// Slack for keypoint localisation added to every search radius, px.
+const KEYPOINT_SLACK_PX: f64 = 8.0;
+/// A coarse match agrees with an alignment when it is this close, px.
+const ALIGN_THRESHOLD_PX: f64 = 4.0;
+/// Coarse matches that must agree before the fine window is trusted.
+const ALIGN_MIN_INLIERS: usize = 12;
+/// Features matched at a time in the prior's window to align it (the strongest first).
+pub const COARSE_FEATURES: usize = 150;
+/// Coarse matches wanted before an alignment is tried (twice the inliers it needs).
+const COARSE_PAIRS: usize = 2 * ALIGN_MIN_INLIERS;
+
+/// The descriptors of the frame and of the predicted landmarks, and their distance.
+struct Descriptors<'a> {
+    map: &'a MapDatabase,
+    bytes: usize,
+    frame_bytes: &'a [u8],
+    /// SIFT: floats of the frame, and of the predicted landmarks (row k for predicted[k]).
+    floats: Option<(&'a [f32], Vec<f32>)>,
+    /// The map index of each predicted landmark.
+    landmarks: Vec<usize>,
+}
+
+impl<'a> Descriptors<'a> {
+    fn new(
+        map: &'a MapDatabase,
+        features: &'a Features,
+        predicted: &[(usize, Vector2<f64>)],
+    ) -> Result<Self, FeatureError> {
+        let bytes = map.family().bytes();
+        // SIFT descriptors as floats, converted only for the predicted
+        // landmarks, not for the whole map on every frame.
+        let floats = if map.family() == DescriptorFamily::Sift {
+            let landmarks = predicted
+                .iter()
+                .flat_map(|&(landmark, _)| {
+                    map.descriptors[landmark * bytes..(landmark + 1) * bytes].chunks_exact(4)
+                })
+                .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+                .collect();
+            Some((features.descriptors.data_typed::<f32>()?, landmarks))
+        } else {
+            None
+        };
+        Ok(Self {
+            map,
+            bytes,
+            frame_bytes: features.descriptors.data_bytes()?,
+            floats,
+            landmarks: predicted.iter().map(|&(i, _)| i).collect(),
+        })
     }
-    Ok(out)
+
+    /// Distance between frame feature `feature` and predicted landmark `k`.
+    #[inline]
+    fn distance(&self, feature: usize, k: usize) -> f32 {
+        match &self.floats {
+            Some((frame, landmarks)) => l2(
+                &frame[feature * 128..(feature + 1) * 128],
+                &landmarks[k * 128..(k + 1) * 128],
+            ),
+            None => {
+                let (b, landmark) = (self.bytes, self.landmarks[k]);
+                hamming(
+                    &self.frame_bytes[feature * b..(feature + 1) * b],
+                    &self.map.descriptors[landmark * b..(landmark + 1) * b],
+                ) as f32
+            }
+        }
+    }
+}
+
+/// Predicted landmark pixels bucketed in square cells of the search radius:
+/// a feature's candidates are in its own cell and the eight around it.
+struct Buckets<'a> {
+    points: &'a [(usize, Vector2<f64>)],
+    radius: f64,
+    cell: f64,
+    columns: usize,
+    rows: usize,
+    /// Where each cell's members start in `members` (one more than cells).
+    starts: Vec<usize>,
+    /// Indices into `points`, cell by cell.
+    members: Vec<usize>,
+}
+
+/// A feature's best landmark `k`, its distance `d1` and the second best `d2`.
+struct BestMatch {
+    feature: usize,
+    k: usize,
+    d1: f32,
+    d2: f32,
+}
+
+impl<'a> Buckets<'a> {
+    fn new(points: &'a [(usize, Vector2<f64>)], size: (usize, usize), radius: f64) -> Self {
+        let cell = radius.max(KEYPOINT_SLACK_PX);
+        let (w, h) = (size.0 as f64, size.1 as f64);
+        let columns = ((w + 2.0 * radius) / cell).ceil() as usize + 1;
+        let rows = ((h + 2.0 * radius) / cell).ceil() as usize + 1;
+        let mut b = Self {
+            points,
+            radius,
+            cell,
+            columns,
+            rows,
+            starts: vec![0; columns * rows + 1],
+            members: vec![0; points.len()],
+        };
+        let cells: Vec<Option<usize>> = points.iter().map(|(_, c)| b.index(c)).collect();
+        for c in cells.iter().flatten() {
+            b.starts[c + 1] += 1;
+        }
+        for k in 1..b.starts.len() {
+            b.starts[k] += b.starts[k - 1];
+        }
+        let mut fill = b.starts.clone();
+        for (k, c) in cells.iter().enumerate() {
+            if let Some(c) = c {
+                b.members[fill[*c]] = k;
+                fill[*c] += 1;
+            }
+        }
+        b
+    }
+
+    /// The cell of pixel `p`, as (column, row); may lie outside the grid.
+    fn cell_of(&self, p: &Vector2<f64>) -> (isize, isize) {
+        (
+            ((p.x + self.radius) / self.cell).floor() as isize,
+            ((p.y + self.radius) / self.cell).floor() as isize,
+        )
+    }
+
+    fn index(&self, p: &Vector2<f64>) -> Option<usize> {
+        let (cx, cy) = self.cell_of(p);
+        (cx >= 0 && cy >= 0 && (cx as usize) < self.columns && (cy as usize) < self.rows)
+            .then(|| cy as usize * self.columns + cx as usize)
+    }
+
+    /// Compares each of the features `which` with the predicted landmarks
+    /// within the radius of it, into `scan`.
+    fn scan(
+        &self,
+        features: &Features,
+        which: &[usize],
+        descriptors: &Descriptors,
+        scan: &mut Scan,
+    ) {
+        let r2 = self.radius * self.radius;
+        for &fi in which {
+            let p = &features.points[fi];
+            let (cx, cy) = self.cell_of(p);
+            let mut entry = (f32::INFINITY, f32::INFINITY, usize::MAX);
+            for yy in (cy - 1).max(0)..=(cy + 1).min(self.rows as isize - 1) {
+                for xx in (cx - 1).max(0)..=(cx + 1).min(self.columns as isize - 1) {
+                    let c = yy as usize * self.columns + xx as usize;
+                    for &k in &self.members[self.starts[c]..self.starts[c + 1]] {
+                        if (self.points[k].1 - p).norm_squared() > r2 {
+                            continue;
+                        }
+                        let d = descriptors.distance(fi, k);
+                        if d < entry.0 {
+                            entry = (d, entry.0, k);
+                        } else if d < entry.1 {
+                            entry.1 = d;
+                        }
+                        if d < scan.best_feature_of[k].0 {
+                            scan.best_feature_of[k] = (d, fi);
+                        }
+                    }
+                }
+            }
+            scan.per_feature[fi] = entry;
+            scan.seen[fi] = true;
+            scan.scanned.push(fi);
+        }
+    }
+}
+
+/// What a guided search has found so far: per feature its best and second
+/// best distance and best landmark, per landmark its best feature.
+struct Scan {
+    per_feature: Vec<(f32, f32, usize)>,
+    best_feature_of: Vec<(f32, usize)>,
+    seen: Vec<bool>,
+    /// The features compared so far, in order.
+    scanned: Vec<usize>,
+}
+
+impl Scan {
+    fn new(features: usize, landmarks: usize) -> Self {
+        Self {
+            per_feature: vec![(f32::INFINITY, f32::INFINITY, usize::MAX); features],
+            best_feature_of: vec![(f32::INFINITY, usize::MAX); landmarks],
+            seen: vec![false; features],
+            scanned: Vec::with_capacity(features),
+        }
+    }
+
+    /// Of the features scanned, those whose nearest landmark passes the
+    /// ratio test and (with `mutual`) has them as its own nearest of those
+    /// scanned; in feature order.
+    fn matches(&self, options: &FrameMatchOptions) -> Vec<BestMatch> {
+        let ratio = options.descriptors.ratio;
+        (0..self.per_feature.len())
+            .filter(|&fi| self.seen[fi])
+            .filter_map(|fi| {
+                let (d1, d2, k) = self.per_feature[fi];
+                // d1 >= ratio * d2 fails the ratio test (an infinite d2, a lone candidate, passes).
+                if k == usize::MAX || d1 >= ratio * d2 {
+                    return None;
+                }
+                if options.descriptors.mutual && self.best_feature_of[k].1 != fi {
+                    return None;
+                }
+                Some(BestMatch {
+                    feature: fi,
+                    k,
+                    d1,
+                    d2,
+                })
+            })
+            .collect()
+    }
 }
 
 /// Pixels and landmark positions of correspondences, as the pose estimator takes them.

@@ -20,6 +20,7 @@ use lodestar_mapdb::{
 use lodestar_render::FrameRenderer;
 use lodestar_synthetic::{normal3, rng_for};
 use lodestar_world::generate::{generate_world, terrain_height, WorldSpec};
+use lodestar_world::World;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use rand::Rng;
 
@@ -37,6 +38,37 @@ const AREA: Area = Area {
     x1: 3300.0,
     y1: 900.0,
 };
+
+/// A camera 1000 m above the ground of the area's middle, heading anywhere,
+/// tilted by `tilt_deg` per axis; and the filter's prediction of it: 20 m off
+/// per axis, and an attitude that is itself off by 2 degrees per axis (what
+/// the stage has: the commanded attitude, not the true one), with a stated
+/// uncertainty of 3 degrees.
+fn pose_and_prior(world: &World, rng: &mut impl Rng, tilt_deg: f64) -> (CameraPose, PosePrior) {
+    let (x, y) = (
+        rng.random_range(2300.0..2700.0),
+        rng.random_range(-200.0..200.0),
+    );
+    let ground = world.height(x, y).unwrap();
+    let nadir = CameraPose::looking_down(
+        Vector3::new(x, y, ground + 1000.0),
+        rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+    );
+    let tilt = Rotation3::new(normal3(rng) * tilt_deg.to_radians()).into_inner();
+    let truth = CameraPose::new(tilt * nadir.rotation, nadir.centre);
+    let attitude_error = Rotation3::new(normal3(rng) * 2f64.to_radians()).into_inner();
+    let prior = PosePrior {
+        pose: CameraPose::new(
+            attitude_error * truth.rotation,
+            truth.centre + normal3(rng) * 20.0,
+        ),
+        centre_covariance: Matrix3::identity() * 400.0,
+        landmark_covariance: Matrix3::identity() * 4.0,
+        attitude_sigma: 3f64.to_radians(),
+        pixel_sigma: 1.5,
+    };
+    (truth, prior)
+}
 
 #[test]
 fn rendered_frames_give_fixes_at_the_nominal_altitude() {
@@ -56,34 +88,8 @@ fn rendered_frames_give_fixes_at_the_nominal_altitude() {
     let (mut ok, mut worst) = (0, 0.0f64);
     let mut frame = vec![0u8; 640 * 480];
     for _ in 0..frames {
-        // Nominal altitude: 1000 m above the ground, heading anywhere, 2 degree tilt noise.
-        let (x, y) = (
-            rng.random_range(2300.0..2700.0),
-            rng.random_range(-200.0..200.0),
-        );
-        let ground = world.height(x, y).unwrap();
-        let nadir = CameraPose::looking_down(
-            Vector3::new(x, y, ground + 1000.0),
-            rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
-        );
-        let tilt = Rotation3::new(normal3(&mut rng) * 2f64.to_radians()).into_inner();
-        let truth = CameraPose::new(tilt * nadir.rotation, nadir.centre);
+        let (truth, prior) = pose_and_prior(&world, &mut rng, 2.0);
         renderer.render(&truth, &mut frame).unwrap();
-        // The filter's prediction: 20 m off per axis, and an attitude that is
-        // itself off by the 2 degrees per axis of the camera's jitter (what
-        // the stage has: the commanded attitude, not the true one), with a
-        // stated uncertainty of 3 degrees.
-        let attitude_error = Rotation3::new(normal3(&mut rng) * 2f64.to_radians()).into_inner();
-        let prior = PosePrior {
-            pose: CameraPose::new(
-                attitude_error * truth.rotation,
-                truth.centre + normal3(&mut rng) * 20.0,
-            ),
-            centre_covariance: Matrix3::identity() * 400.0,
-            landmark_covariance: Matrix3::identity() * 4.0,
-            attitude_sigma: 3f64.to_radians(),
-            pixel_sigma: 1.5,
-        };
         let found = frame_correspondences(
             &mut detector,
             &map,
@@ -113,6 +119,86 @@ fn rendered_frames_give_fixes_at_the_nominal_altitude() {
     // margin. A prior that claims 0.2 degrees for its 2-degree attitude error
     // gives 27 of 30 (worst 80.9 m), which this must catch.
     assert!(ok + 1 >= frames, "{ok}/{frames}");
+}
+
+/// Coarse to fine (`FrameMatchOptions::coarse_features`) on the same frames
+/// and priors as one pass: the prior 20 m off per axis, its attitude off by
+/// 2 degrees per axis (so the strongest points' matches must first find a
+/// shift, a turn and the keystone a tilt makes), stated at 3 degrees. It
+/// must find as many right matches (within 3 px of the landmark seen from
+/// the true pose) and as many fixes, in a window a few pixels wide instead
+/// of about 130.
+#[test]
+fn coarse_to_fine_matching_finds_what_one_pass_finds() {
+    let world = generate_world(&spec(), &|_, _| {}).unwrap();
+    let options = BuildOptions {
+        detector: DetectorKind::Orb,
+        ..Default::default()
+    };
+    let map = MapDatabase::build(&world, &[AREA], &options, &|_, _| {}).unwrap();
+    let camera = PinholeCamera::new(554.0, 554.0, 320.0, 240.0);
+    let renderer = FrameRenderer::new(&world, camera, 640, 480);
+    let mut detector = Detector::new(DetectorKind::Orb, 1500).unwrap();
+    let mut rng = rng_for("coarse_to_fine");
+    let heights = world.height_range();
+    let one_pass = FrameMatchOptions::default();
+    let coarse = FrameMatchOptions {
+        coarse_features: lodestar_mapdb::matching::COARSE_FEATURES,
+        ..Default::default()
+    };
+    let frames = 20;
+    // Per option: fixes within 15 m and 1 degree, right matches, all matches.
+    let mut tally = [(0usize, 0usize, 0usize); 2];
+    let mut frame = vec![0u8; 640 * 480];
+    for _ in 0..frames {
+        let (truth, prior) = pose_and_prior(&world, &mut rng, 1.0);
+        renderer.render(&truth, &mut frame).unwrap();
+        for (options, t) in [&one_pass, &coarse].into_iter().zip(&mut tally) {
+            let found = frame_correspondences(
+                &mut detector,
+                &map,
+                &camera,
+                &frame,
+                (640, 480),
+                Some(&prior),
+                heights,
+                options,
+            )
+            .unwrap();
+            t.2 += found.correspondences.len();
+            t.1 += found
+                .correspondences
+                .iter()
+                .filter(|c| {
+                    camera
+                        .project(&truth, &c.landmark)
+                        .is_some_and(|p| (p - c.pixel).norm() < 3.0)
+                })
+                .count();
+            let (pixels, points) = pixels_and_points(&found.correspondences);
+            if let Ok(fix) = estimate_pose(&camera, &pixels, &points, &PoseOptions::default(), None)
+            {
+                let e = fix.pose.centre_distance_to(&truth);
+                let a = fix.pose.rotation_angle_to(&truth).to_degrees();
+                if e < 15.0 && a < 1.0 {
+                    t.0 += 1;
+                }
+            }
+        }
+    }
+    let [(fix1, right1, all1), (fix2, right2, all2)] = tally;
+    println!(
+        "one pass: {fix1}/{frames} fixes, {right1} right of {all1} matches; \
+         coarse to fine: {fix2}/{frames} fixes, {right2} right of {all2}"
+    );
+    assert!(
+        fix2 + 1 >= fix1,
+        "fixes: one pass {fix1}, coarse to fine {fix2}"
+    );
+    assert!(
+        right2 as f64 >= 0.95 * right1 as f64,
+        "right matches: one pass {right1}, coarse to fine {right2}"
+    );
 }
 
 #[test]

@@ -147,6 +147,11 @@ pub struct PipelineConfig {
     /// whole frame (scenario key `feature_grid`).
     #[serde(default = "default_feature_grid")]
     pub feature_grid: [usize; 2],
+    /// Guided matching coarse to fine: the strongest points matched first
+    /// align the prediction, then all are searched for a few pixels around
+    /// it (scenario key `coarse_to_fine`; see `lodestar_mapdb::matching`).
+    #[serde(default)]
+    pub coarse_to_fine: bool,
     /// Pixel noise assumed by the gate and the bearing noise, px.
     pub pixel_sigma: f64,
     /// Map landmark errors, m.
@@ -186,6 +191,54 @@ pub struct PipelineConfig {
     /// table `[foxglove]`): absent, no bridge runs.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub foxglove: Option<FoxgloveConfig>,
+    /// The stages' SCHED_FIFO priorities in realtime runs (scenario table
+    /// `[scheduling]`; see [`crate::scheduling`]).
+    #[serde(default)]
+    pub scheduling: StagePriorities,
+}
+
+/// SCHED_FIFO priority of each stage in realtime runs, 1-99 (higher runs
+/// first); 0, the default, keeps a stage on the normal scheduler. With only
+/// the pipeline on the machine it bought nothing (the Sentinel-2 route,
+/// README); it is for a machine where other work competes for the cores.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StagePriorities {
+    /// Frames and the tick clock.
+    pub source: u8,
+    /// Feature extraction and matching.
+    pub features: u8,
+    /// The pose from the matches.
+    pub ransac: u8,
+    /// The filter.
+    pub pkf: u8,
+    /// The command.
+    pub control: u8,
+}
+
+impl StagePriorities {
+    /// The priority of stage `name`; `None` for a process that is not one of the five.
+    pub fn of(&self, name: &str) -> Option<u8> {
+        Some(match name {
+            "source" => self.source,
+            "features" => self.features,
+            "ransac" => self.ransac,
+            "pkf" => self.pkf,
+            "control" => self.control,
+            _ => return None,
+        })
+    }
+
+    /// Each priority within 0..=99; the error names it (`scheduling.pkf`).
+    pub fn validate(&self) -> Result<()> {
+        for stage in ["source", "features", "ransac", "pkf", "control"] {
+            let p = self.of(stage).unwrap_or(0);
+            if p > 99 {
+                bail!("scheduling.{stage} = {p}: must be within 0..=99 (0: the normal scheduler)");
+            }
+        }
+        Ok(())
+    }
 }
 
 /// What the MAVLink bridge (`lodestar-mavlink`) sends, and where.
@@ -425,6 +478,7 @@ impl PipelineConfig {
     /// before any stage starts instead of turning into NaN estimates that
     /// every stage rejects.
     pub fn validate(&self) -> Result<()> {
+        self.scheduling.validate()?;
         if self.run.is_empty()
             || !self
                 .run

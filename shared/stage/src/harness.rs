@@ -31,6 +31,7 @@ use crate::bus::{Bus, Input, Output, Svc, Topic};
 use crate::clock::now_ns;
 use crate::config::PipelineConfig;
 use crate::metrics::{Metrics, RecordWriter};
+use crate::scheduling::{self, Scheduling, HELPER_NICE};
 
 /// Housekeeping period: history for late subscribers, request checks.
 const HOUSEKEEPING_NS: u64 = 100_000_000;
@@ -107,6 +108,41 @@ pub struct Harness {
     handover_out: Output<Handover>,
     stats: Output<StageStats>,
     standby: bool,
+    /// The scheduling class the process got ([`crate::scheduling`]), for its record.
+    scheduling: String,
+}
+
+/// How process `name` asks to be scheduled in a run of `config`: the
+/// stages by `[scheduling]`, the MAVLink bridge by `[mavlink]
+/// realtime_priority`, the Foxglove bridge nicer than the stages; all on
+/// the normal scheduler in lockstep.
+fn scheduling_of(name: &str, config: &PipelineConfig) -> Option<Scheduling> {
+    if config.mode != crate::Mode::Realtime {
+        return None;
+    }
+    Some(match name {
+        "mavlink" => Scheduling::Fifo(config.mavlink.as_ref().map_or(0, |m| m.realtime_priority)),
+        "foxglove" => Scheduling::Nicer(HELPER_NICE),
+        stage => config
+            .scheduling
+            .of(stage)
+            .map_or(Scheduling::Normal, Scheduling::Fifo),
+    })
+}
+
+/// A stage's figures with the scheduling class it ran under added.
+fn with_scheduling(extra: serde_json::Value, scheduling: &str) -> serde_json::Value {
+    let mut extra = match extra {
+        serde_json::Value::Object(m) => m,
+        serde_json::Value::Null => serde_json::Map::new(),
+        other => {
+            let mut m = serde_json::Map::new();
+            m.insert("figures".into(), other);
+            m
+        }
+    };
+    extra.insert("scheduling".into(), scheduling.into());
+    serde_json::Value::Object(extra)
 }
 
 /// Encodes "no tick yet" in a stamp.
@@ -116,6 +152,11 @@ impl Harness {
     /// Opens the node and the control ports of stage `name`.
     pub fn new(name: &str, args: &StageArgs) -> Result<Self> {
         let config = PipelineConfig::load(&args.config)?;
+        // First, so that every thread the process starts inherits it.
+        let scheduling = match scheduling_of(name, &config) {
+            Some(wanted) => scheduling::apply(&format!("lodestar-{name}"), wanted),
+            None => "other (lockstep)".into(),
+        };
         let bus = Bus::new(&config.run, name, args.instance)?;
         let metrics = Metrics::new(name, args.instance, config.tick_ns());
         let mut listeners = Vec::new();
@@ -138,6 +179,7 @@ impl Harness {
             handover_out,
             stats,
             standby: args.standby,
+            scheduling,
         })
     }
 
@@ -175,6 +217,7 @@ impl Harness {
             handover_out,
             stats,
             mut standby,
+            scheduling,
         } = self;
         let me = bus.instance();
         let waitset = WaitSetBuilder::new()
@@ -289,13 +332,15 @@ impl Harness {
             if now >= report_at {
                 report_at = now + REPORT_NS;
                 let _ = stats.send(metrics.snapshot(role));
-                writer.offer(&metrics, stage.extra());
+                writer.offer(&metrics, with_scheduling(stage.extra(), &scheduling));
             }
         };
         drop(guards);
         drop(writer); // its last periodic record, before the final one
         stage.finish();
-        metrics.record(stage.extra()).write(&dir)?;
+        metrics
+            .record(with_scheduling(stage.extra(), &scheduling))
+            .write(&dir)?;
         let _ = stats.send(metrics.snapshot(Role::Leaving));
         outcome
     }

@@ -11,12 +11,16 @@ pub mod fix;
 pub mod harness;
 pub mod metrics;
 pub mod prior;
+pub mod scheduling;
 pub mod sequence;
 pub mod window;
 
 pub use bus::{Bus, FrameInput, FrameOutput, Input, Output, Topic};
 pub use clock::now_ns;
-pub use config::{CameraConfig, FoxgloveConfig, MavlinkConfig, Mode, PipelineConfig, ReplayConfig};
+pub use config::{
+    CameraConfig, FoxgloveConfig, MavlinkConfig, Mode, PipelineConfig, ReplayConfig,
+    StagePriorities,
+};
 pub use fix::bearing_frame;
 pub use harness::{main_of, Context, Flow, Harness, Stage, StageArgs};
 pub use metrics::{Metrics, StageRecord};
