@@ -13,6 +13,7 @@ use lodestar_mapdb::{match_frame, match_frame_guided, FrameMatchOptions, MapData
 use lodestar_messages::{CorrespondenceMsg, EstimateMsg, Matches, Stamp, MAX_CORRESPONDENCES};
 use lodestar_stage::bus::FrameInput;
 use lodestar_stage::clock::thread_cpu_ns;
+use lodestar_stage::metrics::histogram;
 use lodestar_stage::prior::{pose_prior, Guide};
 use lodestar_stage::{
     main_of, now_ns, Context, Flow, FrameSequence, Harness, Input, Output, Stage, TickWindow, Topic,
@@ -56,12 +57,11 @@ struct Phases {
 
 impl Phases {
     fn new() -> Self {
-        let h = || Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("histogram bounds");
         Self {
-            detect_wall: h(),
-            detect_cpu: h(),
-            match_wall: h(),
-            match_cpu: h(),
+            detect_wall: histogram(),
+            detect_cpu: histogram(),
+            match_wall: histogram(),
+            match_cpu: histogram(),
         }
     }
 

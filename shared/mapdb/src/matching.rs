@@ -242,7 +242,7 @@ pub fn match_frame_guided(
         for chunk in strongest.chunks(batch) {
             wide.scan(features, chunk, &descriptors, &mut scan);
             let found = scan.matches(options);
-            if found.len() < COARSE_PAIRS && scan.scanned.len() < features.len() {
+            if found.len() < COARSE_PAIRS && scan.scanned < features.len() {
                 continue;
             }
             let pairs: Vec<Pair> = found
@@ -468,7 +468,7 @@ impl<'a> Buckets<'a> {
             }
             scan.per_feature[fi] = entry;
             scan.seen[fi] = true;
-            scan.scanned.push(fi);
+            scan.scanned += 1;
         }
     }
 }
@@ -479,8 +479,8 @@ struct Scan {
     per_feature: Vec<(f32, f32, usize)>,
     best_feature_of: Vec<(f32, usize)>,
     seen: Vec<bool>,
-    /// The features compared so far, in order.
-    scanned: Vec<usize>,
+    /// How many features have been compared.
+    scanned: usize,
 }
 
 impl Scan {
@@ -489,7 +489,7 @@ impl Scan {
             per_feature: vec![(f32::INFINITY, f32::INFINITY, usize::MAX); features],
             best_feature_of: vec![(f32::INFINITY, usize::MAX); landmarks],
             seen: vec![false; features],
-            scanned: Vec::with_capacity(features),
+            scanned: 0,
         }
     }
 

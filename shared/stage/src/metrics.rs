@@ -15,7 +15,8 @@ use crate::clock::now_ns;
 /// Highest latency a histogram holds, ns (ten minutes).
 const MAX_NS: u64 = 600_000_000_000;
 
-fn histogram() -> Histogram<u64> {
+/// An empty latency histogram, ns, of the bounds every stage records with.
+pub fn histogram() -> Histogram<u64> {
     Histogram::new_with_bounds(1, MAX_NS, 3).expect("valid histogram bounds")
 }
 
