@@ -270,6 +270,7 @@ fn absurd_scenarios_are_refused_naming_the_field() {
         ),
         ("pixel_sigma = 0", "pixel_sigma"),
         ("[scheduling]\npkf = 120", "scheduling.pkf"),
+        ("match_distinct_px = -1.0", "match_distinct_px"),
     ];
     for (i, (line, field)) in cases.iter().enumerate() {
         let path = dir.join(format!("bad{i}.toml"));

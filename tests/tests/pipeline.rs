@@ -99,6 +99,8 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
     assert!(num(&a["fixes"]) >= 0.7 * 321.0, "{a}");
     // Control times every command from its frame's capture: one per tick.
     assert!(num(&r["end_to_end"]["count"]) >= 321.0, "{r}");
+    fixes_are_near_their_bound(&a["fix_bound"], num(&a["fixes"]));
+    funnel_narrows(&plain.join("trace.csv"));
 
     // Swapped: five hand-overs, nothing lost, and the very same flight.
     let s = report(&swapped);
@@ -138,6 +140,65 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
         estimates(&plain),
         "a crash changed the estimate"
     );
+}
+
+/// Every accepted fix has its Cramér-Rao bound (from its own inliers at the
+/// true pose), and the fixes' errors are near it. Measured on this flight:
+/// median |error| / sqrt(tr CRB) 1.20, 95th percentile 2.68 (1.25 and 2.69
+/// on 60 s of seed 8675309). A centre error exactly at its bound would give
+/// a median of 0.89 (the median of a chi-square of 3 over 3, square-rooted),
+/// so a median under 0.6 means a bound too loose (the wrong noise or
+/// Jacobian); over 1.8, fixes far off what their inliers allow.
+fn fixes_are_near_their_bound(bound: &Value, fixes: f64) {
+    assert_eq!(
+        num(&bound["fixes"]),
+        fixes,
+        "a fix without its bound: {bound}"
+    );
+    let median = num(&bound["ratio_median"]);
+    assert!((0.6..=1.8).contains(&median), "{bound}");
+    assert!(num(&bound["ratio_p95"]) <= 4.0, "{bound}");
+    assert!(num(&bound["crb_median_m"]) > 0.0, "{bound}");
+}
+
+/// The match funnel in `trace.csv` narrows at every step: features, those
+/// with a candidate in the search radius, those passing the ratio test, the
+/// matches, the inliers, the correct inliers.
+fn funnel_narrows(trace: &std::path::Path) {
+    let text = std::fs::read_to_string(trace).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let column = |name: &str| header.iter().position(|h| *h == name).expect(name);
+    let steps = [
+        "features",
+        "with_candidates",
+        "ratio_passed",
+        "matches",
+        "inliers",
+        "correct_inliers",
+    ]
+    .map(column);
+    let mut checked = 0;
+    for line in lines {
+        let row: Vec<&str> = line.split(',').collect();
+        let Some(counts) = steps
+            .iter()
+            .map(|&i| row[i].parse::<u32>().ok())
+            .collect::<Option<Vec<u32>>>()
+        else {
+            continue; // no accepted fix on this tick
+        };
+        if row[column("fix_status")] != "0" {
+            continue;
+        }
+        assert!(
+            counts.windows(2).all(|w| w[0] >= w[1]),
+            "the funnel widens at tick {}: {counts:?}",
+            row[0]
+        );
+        checked += 1;
+    }
+    assert!(checked > 200, "only {checked} fixes with a funnel");
 }
 
 /// Opens publishers on the run's services and sends one malformed message to

@@ -3,8 +3,9 @@
 
 use std::collections::BTreeMap;
 
-use lodestar_messages::{Command, EstimateMsg, Fix, FixStatus, Tick, Truth};
-use nalgebra::{Matrix3, Vector3};
+use lodestar_geometry::{centre_bound, CameraPose, PinholeCamera};
+use lodestar_messages::{Command, EstimateMsg, Fix, FixStatus, Matches, Tick, Truth};
+use nalgebra::{Matrix3, Vector2, Vector3};
 use serde_json::{json, Value};
 
 /// One tick's figures.
@@ -26,6 +27,20 @@ pub struct TickRecord {
     pub fix_counts: (u32, u32),
     /// Standard deviations of the fix's centre, m.
     pub fix_sigma: [f64; 3],
+    /// The fix's inliers as a mask over its frame's matches (an accepted fix only).
+    pub fix_inliers: Option<[u64; lodestar_messages::MAX_CORRESPONDENCES / 64]>,
+    /// The true camera attitude of this tick's frame, when one was rendered.
+    pub camera_rotation: Option<Matrix3<f64>>,
+    /// Cramér-Rao bound of the fix's centre from its inliers at the true
+    /// pose (`lodestar_geometry::crb`), m², and the pixel noise it assumes.
+    pub fix_bound: Option<(Matrix3<f64>, f64)>,
+    /// What the features stage kept at each step of matching this frame.
+    pub funnel: Option<Funnel>,
+    /// Correspondences gated in by the ransac stage.
+    pub gated: u32,
+    /// Correspondences, and inliers, within [`CORRECT_PX`] of their
+    /// landmark's projection at the true pose.
+    pub correct: Option<(u32, u32)>,
     /// Estimated position and its covariance.
     pub estimate: Option<([f64; 6], [[f64; 3]; 3])>,
     /// A command went out for this tick.
@@ -33,6 +48,28 @@ pub struct TickRecord {
     /// Capture to command publish, ns.
     pub e2e_ns: Option<u64>,
 }
+
+/// A reprojection error at the true pose under this, px, makes a match correct
+/// (the ransac stage's inlier threshold).
+pub const CORRECT_PX: f64 = 3.0;
+
+/// Per frame, the candidates left after each step of the features stage.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Funnel {
+    /// Feature points detected.
+    pub features: u32,
+    /// Map landmarks projected into the predicted image.
+    pub predicted: u32,
+    /// Features with a landmark within the search radius.
+    pub with_candidates: u32,
+    /// Of those, passed the ratio test.
+    pub ratio_passed: u32,
+    /// Scale of the frame at detection.
+    pub scale: f64,
+}
+
+/// A frame's correspondence: its pixel and its landmark's position.
+pub type PixelAndLandmark = (Vector2<f64>, Vector3<f64>);
 
 /// Everything recorded, by tick.
 #[derive(Default)]
@@ -52,7 +89,14 @@ pub struct Trace {
     /// A replay without `truth.csv`: the truth messages carry ticks only,
     /// and every accuracy figure is null.
     pub no_truth: bool,
+    /// The on-board camera, for the fixes' Cramér-Rao bounds (none: no bounds).
+    pub camera: Option<PinholeCamera>,
+    /// Correspondences (pixel, landmark) of recent frames whose bound is not computed yet.
+    pub pending_matches: BTreeMap<u64, Vec<PixelAndLandmark>>,
 }
+
+/// Frames of correspondences kept waiting for their fix and truth.
+const PENDING_TICKS: u64 = 64;
 
 fn newer(a: Option<u64>, b: u64) -> Option<u64> {
     Some(a.map_or(b, |a| a.max(b)))
@@ -66,9 +110,75 @@ impl Trace {
         r.truth = (!self.no_truth).then_some(t.state);
         r.reference = Some(t.reference);
         r.misses_so_far = t.deadline_misses;
+        let a = Matrix3::from_fn(|i, j| t.camera_rotation[i][j]);
+        r.camera_rotation = (!self.no_truth && a != Matrix3::zeros()).then_some(a);
         if self.last_truth.is_none_or(|l| t.stamp.tick >= l.stamp.tick) {
             self.last_truth = Some(*t);
         }
+        self.bound_fix(t.stamp.tick);
+    }
+
+    /// Records a frame's correspondences (for its fix's Cramér-Rao bound).
+    pub fn matches(&mut self, m: &Matches) {
+        let tick = m.stamp.tick;
+        self.last_matches_tick = newer(self.last_matches_tick, tick);
+        self.ticks
+            .entry(tick)
+            .or_default()
+            .funnel
+            .get_or_insert(Funnel {
+                features: m.features,
+                predicted: m.predicted_landmarks,
+                with_candidates: m.with_candidates,
+                ratio_passed: m.ratio_passed,
+                scale: m.detection_scale,
+            });
+        if self.camera.is_none() || self.no_truth {
+            return;
+        }
+        let entries = m
+            .entries()
+            .iter()
+            .map(|c| (Vector2::from(c.pixel), Vector3::from(c.landmark)))
+            .collect();
+        self.pending_matches.entry(tick).or_insert(entries);
+        let oldest = tick.saturating_sub(PENDING_TICKS);
+        self.pending_matches = self.pending_matches.split_off(&oldest);
+        self.bound_fix(tick);
+    }
+
+    /// The bound of the fix of `tick`, once its correspondences, inliers and
+    /// true pose are all in (they arrive on three services in any order).
+    fn bound_fix(&mut self, tick: u64) {
+        let Some(camera) = self.camera else { return };
+        let Some(r) = self.ticks.get_mut(&tick) else {
+            return;
+        };
+        let (Some(inliers), Some(rotation), Some(t), None) =
+            (&r.fix_inliers, r.camera_rotation, r.truth, r.fix_bound)
+        else {
+            return;
+        };
+        let Some(entries) = self.pending_matches.get(&tick) else {
+            return;
+        };
+        let (pixels, points): (Vec<_>, Vec<_>) = entries.iter().copied().unzip();
+        let inliers: Vec<usize> = (0..pixels.len())
+            .filter(|&i| inliers[i / 64] & (1 << (i % 64)) != 0)
+            .collect();
+        let truth = CameraPose::new(rotation, Vector3::new(t[0], t[1], t[2]));
+        r.fix_bound = centre_bound(&camera, &pixels, &points, &inliers, &truth)
+            .map(|b| (b.covariance, b.pixel_sigma));
+        let correct = |i: &usize| {
+            camera
+                .project(&truth, &points[*i])
+                .is_some_and(|c| (c - pixels[*i]).norm() < CORRECT_PX)
+        };
+        r.correct = Some((
+            (0..pixels.len()).filter(correct).count() as u32,
+            inliers.iter().filter(|i| correct(i)).count() as u32,
+        ));
+        self.pending_matches.remove(&tick);
     }
 
     /// Records a tick message.
@@ -82,9 +192,14 @@ impl Trace {
         if r.fix.is_none() {
             r.fix = Some((f.status, f.centre));
             r.fix_counts = (f.matches, f.inliers);
+            r.gated = f.gated;
             r.fix_sigma = std::array::from_fn(|i| f.centre_covariance[i][i].max(0.0).sqrt());
+            if f.status == FixStatus::Ok as u32 {
+                r.fix_inliers = Some(f.inlier_mask);
+            }
         }
         self.last_fix_tick = newer(self.last_fix_tick, f.stamp.tick);
+        self.bound_fix(f.stamp.tick);
     }
 
     /// Records an estimate.
@@ -143,18 +258,21 @@ impl Trace {
     pub fn write_csv(&self, path: &std::path::Path) -> std::io::Result<()> {
         use std::fmt::Write as _;
         let mut out = String::from(
-            "tick,x,y,z,vx,vy,vz,ref_x,ref_y,ref_z,est_x,est_y,est_z,est_vx,est_vy,est_vz,pxx,pyy,pzz,fix_status,fix_x,fix_y,fix_z,fix_sx,fix_sy,fix_sz,matches,inliers\n",
+            "tick,x,y,z,vx,vy,vz,ref_x,ref_y,ref_z,est_x,est_y,est_z,est_vx,est_vy,est_vz,pxx,pyy,pzz,fix_status,fix_x,fix_y,fix_z,fix_sx,fix_sy,fix_sz,matches,inliers,crb_sx,crb_sy,crb_sz,crb_pixel_sigma,features,predicted_landmarks,with_candidates,ratio_passed,detection_scale,gated,correct_matches,correct_inliers\n",
         );
         // Shortest text that reads back to the same f64: the trace is exact,
         // so two flights compare bit for bit.
         let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v}"));
+        let u = |v: Option<u32>| v.map_or(String::new(), |v| v.to_string());
         for (k, r) in &self.ticks {
             let t = r.truth;
             let e = r.estimate;
             let f = r.fix;
+            let b = r.fix_bound;
+            let bound_sigma = |i: usize| b.map(|b| b.0[(i, i)].max(0.0).sqrt());
             let _ = writeln!(
                 out,
-                "{k},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{:.3},{:.3},{},{}",
+                "{k},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{:.3},{:.3},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
                 opt(t.map(|t| t[0])), opt(t.map(|t| t[1])), opt(t.map(|t| t[2])),
                 opt(t.map(|t| t[3])), opt(t.map(|t| t[4])), opt(t.map(|t| t[5])),
                 opt(r.reference.map(|p| p[0])), opt(r.reference.map(|p| p[1])), opt(r.reference.map(|p| p[2])),
@@ -165,6 +283,12 @@ impl Trace {
                 opt(f.map(|f| f.1[0])), opt(f.map(|f| f.1[1])), opt(f.map(|f| f.1[2])),
                 r.fix_sigma[0], r.fix_sigma[1], r.fix_sigma[2],
                 r.fix_counts.0, r.fix_counts.1,
+                opt(bound_sigma(0)), opt(bound_sigma(1)), opt(bound_sigma(2)),
+                opt(b.map(|b| b.1)),
+                u(r.funnel.map(|f| f.features)), u(r.funnel.map(|f| f.predicted)),
+                u(r.funnel.map(|f| f.with_candidates)), u(r.funnel.map(|f| f.ratio_passed)),
+                opt(r.funnel.map(|f| f.scale)), r.gated,
+                u(r.correct.map(|c| c.0)), u(r.correct.map(|c| c.1)),
             );
         }
         std::fs::write(path, out)
@@ -203,13 +327,23 @@ impl Trace {
         let (mut track_sq, mut n_track) = (0.0, 0usize);
         let mut fixes = 0u64;
         let mut fix_errors = Vec::new();
+        // Per bounded fix: |error| / sqrt(tr CRB), sqrt(tr CRB), and error² / CRB per axis.
+        let (mut ratios, mut bounds, mut axis_nees) = (Vec::new(), Vec::new(), [0.0; 3]);
         for r in self.ticks.values() {
             if let Some((status, centre)) = r.fix {
                 if status == FixStatus::Ok as u32 {
                     fixes += 1;
                     if let Some(t) = r.truth {
-                        fix_errors
-                            .push((Vector3::from(centre) - Vector3::new(t[0], t[1], t[2])).norm());
+                        let e = Vector3::from(centre) - Vector3::new(t[0], t[1], t[2]);
+                        fix_errors.push(e.norm());
+                        if let Some((c, _)) = r.fix_bound {
+                            let bound = c.trace().max(0.0).sqrt();
+                            ratios.push(e.norm() / bound);
+                            bounds.push(bound);
+                            for (i, n) in axis_nees.iter_mut().enumerate() {
+                                *n += e[i] * e[i] / c[(i, i)];
+                            }
+                        }
                     }
                 }
             }
@@ -247,11 +381,9 @@ impl Trace {
                 (s / n as f64).sqrt()
             }
         };
-        fix_errors.sort_by(f64::total_cmp);
-        let median = fix_errors
-            .get(fix_errors.len() / 2)
-            .copied()
-            .unwrap_or(f64::NAN);
+        let median = quantile(&mut fix_errors, 0.5);
+        let bounded = ratios.len();
+        let axis_nees = axis_nees.map(|n| finite(n / bounded as f64));
         json!({
             "position_rmse_m": finite(rms(sq, n)),
             "position_rmse_observed_m": finite(rms(sq_obs, n_obs)),
@@ -262,8 +394,24 @@ impl Trace {
             "estimated_ticks": n,
             "observed_ticks": n_obs,
             "fix_error_median_m": finite(median),
+            "fix_bound": {
+                "fixes": bounded,
+                "crb_median_m": finite(quantile(&mut bounds, 0.5)),
+                "ratio_median": finite(quantile(&mut ratios, 0.5)),
+                "ratio_p95": finite(quantile(&mut ratios, 0.95)),
+                "axis_error_sq_over_crb": axis_nees,
+            },
         })
     }
+}
+
+/// The `p` quantile of `v` (nearest rank; NaN when empty); sorts `v`.
+fn quantile(v: &mut [f64], p: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v[((v.len() - 1) as f64 * p).round() as usize]
 }
 
 /// JSON has no NaN: a missing figure is `null`.

@@ -121,6 +121,12 @@ impl<'a> Recorder<'a> {
             metrics: Metrics::new("launcher", 0, config.tick_ns()),
             trace: Trace {
                 no_truth: config.replay.as_ref().is_some_and(|r| !r.truth),
+                camera: Some(lodestar_geometry::PinholeCamera::new(
+                    config.camera.fx,
+                    config.camera.fy,
+                    config.camera.cx,
+                    config.camera.cy,
+                )),
                 ..Trace::default()
             },
             stats: BTreeMap::new(),
@@ -168,8 +174,7 @@ impl<'a> Recorder<'a> {
             trace.command(&c);
         }
         while let Some(m) = self.matches.next_valid(metrics) {
-            let t = m.payload().stamp.tick;
-            trace.last_matches_tick = Some(trace.last_matches_tick.map_or(t, |l| l.max(t)));
+            trace.matches(m.payload());
         }
         for s in self.stats_in.drain(metrics) {
             self.stats.insert((s.name(), s.stamp.instance), s);

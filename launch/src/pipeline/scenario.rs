@@ -46,6 +46,8 @@ pub struct ScenarioFile {
     pub feature_grid: Option<[usize; 2]>,
     /// Guided matching coarse to fine.
     pub coarse_to_fine: Option<bool>,
+    /// Ratio test: candidates this close to the best are one place, px.
+    pub match_distinct_px: Option<f64>,
     /// The stages' SCHED_FIFO priorities in realtime runs.
     pub scheduling: Option<lodestar_stage::StagePriorities>,
     /// Pixel noise, px.
@@ -120,6 +122,7 @@ pub fn default_config() -> PipelineConfig {
         match_resolution: true,
         feature_grid: lodestar_stage::config::default_feature_grid(),
         coarse_to_fine: false,
+        match_distinct_px: 0.0,
         pixel_sigma: 1.5,
         // Template features lifted through a 2 m DEM: about a pixel of the
         // 2 m template horizontally, the DEM's interpolation error vertically.
@@ -171,6 +174,7 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
         match_resolution,
         feature_grid,
         coarse_to_fine,
+        match_distinct_px,
         pixel_sigma,
         landmark_sigma,
         max_bearings,

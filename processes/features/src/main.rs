@@ -9,7 +9,9 @@ use anyhow::{bail, Context as _, Result};
 use hdrhistogram::Histogram;
 use lodestar_features::{Detector, DetectorKind, Grid};
 use lodestar_geometry::PinholeCamera;
-use lodestar_mapdb::{match_frame, match_frame_guided, FrameMatchOptions, MapDatabase};
+use lodestar_mapdb::{
+    match_frame, match_frame_guided_counted, FrameMatchOptions, MapDatabase, MatchFunnel,
+};
 use lodestar_messages::{CorrespondenceMsg, EstimateMsg, Matches, Stamp, MAX_CORRESPONDENCES};
 use lodestar_stage::bus::FrameInput;
 use lodestar_stage::clock::thread_cpu_ns;
@@ -124,6 +126,7 @@ impl Features {
                 } else {
                     0
                 },
+                distinct_px: config.match_distinct_px,
                 ..Default::default()
             },
             frames: bus.frame_input()?,
@@ -184,8 +187,8 @@ impl Stage for Features {
                     .detect_wall
                     .record(wall1.saturating_sub(wall0).max(1));
                 let _ = phases.detect_cpu.record(cpu1.saturating_sub(cpu0).max(1));
-                let correspondences = match &prior {
-                    Some(p) => match_frame_guided(
+                let (correspondences, funnel) = match &prior {
+                    Some(p) => match_frame_guided_counted(
                         &self.map,
                         &features,
                         &camera,
@@ -194,7 +197,19 @@ impl Stage for Features {
                         self.heights,
                         &self.options,
                     )?,
-                    None => match_frame(&self.map, &features, None, &self.options)?,
+                    None => {
+                        // The whole map: every feature has candidates; the
+                        // ratio test and the mutual check are not told apart.
+                        let all = match_frame(&self.map, &features, None, &self.options)?;
+                        let funnel = MatchFunnel {
+                            predicted_landmarks: self.map.landmarks.len(),
+                            with_candidates: features.len(),
+                            ratio_passed: all.len(),
+                            mutual_passed: all.len(),
+                            ..MatchFunnel::default()
+                        };
+                        (all, funnel)
+                    }
                 };
                 let _ = phases
                     .match_wall
@@ -202,21 +217,28 @@ impl Stage for Features {
                 let _ = phases
                     .match_cpu
                     .record(thread_cpu_ns().saturating_sub(cpu1).max(1));
-                Ok(lodestar_mapdb::FrameMatches {
-                    features: features.len(),
-                    correspondences,
-                })
+                Ok((
+                    lodestar_mapdb::FrameMatches {
+                        features: features.len(),
+                        correspondences,
+                    },
+                    funnel,
+                ))
             });
         drop(frame);
         let mut msg = Matches {
             stamp: Stamp::new(0, tick, header.stamp.capture_ns),
             guided: prior.is_some() as u8,
             prior_tick: self.prior.estimate().map_or(u64::MAX, |p| p.stamp.tick),
+            detection_scale: scale,
             ..Default::default()
         };
         match found {
-            Ok(m) => {
+            Ok((m, funnel)) => {
                 msg.features = m.features as u32;
+                msg.predicted_landmarks = funnel.predicted_landmarks as u32;
+                msg.with_candidates = funnel.with_candidates as u32;
+                msg.ratio_passed = funnel.ratio_passed as u32;
                 let mut best = m.correspondences;
                 best.sort_by(|a, b| a.ratio.total_cmp(&b.ratio));
                 best.truncate(MAX_CORRESPONDENCES);

@@ -132,6 +132,9 @@ impl Stage for Ransac {
                 );
                 fix.status = FixStatus::Ok as u32;
                 fix.inliers = pose_fix.inliers.len() as u32;
+                for &i in &pose_fix.inliers {
+                    fix.mark_inlier(i);
+                }
                 fix.iterations = pose_fix.iterations as u32;
                 fix.gated = pose_fix.gated_count as u32;
                 fix.rms_px = pose_fix.rms_px;

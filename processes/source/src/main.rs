@@ -257,6 +257,8 @@ impl Source {
             _pad: [0; 6],
         })?;
         let record = self.recorder.is_some() && self.recorded.is_none_or(|r| tick > r);
+        // The true attitude of this tick's rendered frame, for the evaluator's Cramér-Rao bound.
+        let mut camera_rotation = [[0.0; 3]; 3];
         if let Some(sample) = self.replay_frame.take() {
             self.frames.send(sample)?;
         } else if has_frame {
@@ -270,6 +272,8 @@ impl Source {
                 self.attitude_sigma,
                 &mut rng,
             );
+            camera_rotation =
+                std::array::from_fn(|i| std::array::from_fn(|j| pose.rotation[(i, j)]));
             let (width, height) = (renderer.width(), renderer.height());
             let mut sample = self.frames.loan(width * height)?;
             renderer
@@ -311,6 +315,7 @@ impl Source {
             applied_accel: applied.into(),
             deadline_misses: self.misses,
             command_tick: self.held.1.unwrap_or(u64::MAX),
+            camera_rotation,
         })?;
         ctx.metrics.served(tick, start, self.capture_ns);
         self.sent_at_ns = now_ns();

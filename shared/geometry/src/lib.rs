@@ -14,6 +14,7 @@
 //!   Matas), [`prosac`] (progressive sampling by match quality) and
 //!   [`score_lanes`] (verification in f64/f32 vector lanes).
 //! - [`refine`]: LM on the reprojection error, with the fix's covariance.
+//! - [`crb`]: the Cramér-Rao bound of a fix's centre from its inliers at the true pose.
 //! - [`gate`]: the section 5 gate against the filter's prediction.
 //!
 //! Nothing here panics on bad input: [`estimate_pose`] returns a
@@ -23,6 +24,7 @@
 pub mod absolute_pose;
 pub mod bearings;
 pub mod camera;
+pub mod crb;
 pub mod error;
 pub mod gate;
 pub mod p3p;
@@ -38,6 +40,7 @@ pub mod sprt;
 pub use absolute_pose::{estimate_pose, estimate_pose_ranked, PoseFix, PoseOptions};
 pub use bearings::{fix_bearings, tangent_sigmas, FixBearing, FixNoise};
 pub use camera::{azimuth_elevation, PinholeCamera};
+pub use crb::{centre_bound, CentreBound};
 pub use error::PoseError;
 pub use gate::PosePrior;
 pub use p3p::P3pSolver;

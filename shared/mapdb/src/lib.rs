@@ -37,7 +37,8 @@ pub use database::{Area, BuildOptions, Landmark, MapDatabase, MapGeoref};
 pub use file::MapFileError;
 pub use matching::{
     footprint, frame_correspondences, guided_radius, match_frame, match_frame_guided,
-    pixels_and_points, Correspondence, FrameMatchOptions, FrameMatches,
+    match_frame_guided_counted, pixels_and_points, Correspondence, FrameMatchOptions, FrameMatches,
+    MatchFunnel,
 };
 
 use lodestar_world::World;

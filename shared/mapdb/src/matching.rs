@@ -54,6 +54,30 @@ pub struct FrameMatchOptions {
     /// at a time, until their matches align the prior (0: all features in
     /// the prior's window, one pass).
     pub coarse_features: usize,
+    /// Guided matching: candidates predicted within this many pixels of a
+    /// feature's best one are the same ground point in the ratio test, not
+    /// its runner-up (0: every other candidate competes). The map keeps a
+    /// corner once per pyramid octave, so without it the ratio test refuses
+    /// a feature for matching one place twice (docs/accuracy.md).
+    pub distinct_px: f64,
+}
+
+/// How many candidates each step of guided matching kept, for the match
+/// funnel of docs/accuracy.md.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct MatchFunnel {
+    /// Map landmarks projected into the predicted image (grown by the radius).
+    pub predicted_landmarks: usize,
+    /// Features with at least one candidate within the final search radius.
+    pub with_candidates: usize,
+    /// Of those, the ones that passed the ratio test.
+    pub ratio_passed: usize,
+    /// Of those, the ones that passed the mutual check: the matches.
+    pub mutual_passed: usize,
+    /// The final search radius, px (the fine window when aligned).
+    pub radius_px: f64,
+    /// Coarse to fine aligned the prediction to the frame.
+    pub aligned: bool,
 }
 
 /// The ground area a frame can see: the image corners' rays cut by the
@@ -208,6 +232,22 @@ pub fn match_frame_guided(
     heights: (f64, f64),
     options: &FrameMatchOptions,
 ) -> Result<Vec<Correspondence>, FeatureError> {
+    match_frame_guided_counted(map, features, camera, size, prior, heights, options).map(|m| m.0)
+}
+
+/// [`match_frame_guided`], with what each of its steps kept. Without a
+/// bounded footprint (a corner sees the horizon) the whole map is searched:
+/// every feature has candidates, and the ratio test and the mutual check
+/// are not told apart (both count the matches).
+pub fn match_frame_guided_counted(
+    map: &MapDatabase,
+    features: &Features,
+    camera: &PinholeCamera,
+    size: (usize, usize),
+    prior: &PosePrior,
+    heights: (f64, f64),
+    options: &FrameMatchOptions,
+) -> Result<(Vec<Correspondence>, MatchFunnel), FeatureError> {
     if features.family != map.family() {
         return Err(FeatureError::FamilyMismatch {
             query: features.family,
@@ -215,7 +255,15 @@ pub fn match_frame_guided(
         });
     }
     let Some(area) = footprint(camera, size, Some(prior), heights) else {
-        return match_frame(map, features, None, options);
+        let all = match_frame(map, features, None, options)?;
+        let funnel = MatchFunnel {
+            predicted_landmarks: map.landmarks.len(),
+            with_candidates: features.len(),
+            ratio_passed: all.len(),
+            mutual_passed: all.len(),
+            ..MatchFunnel::default()
+        };
+        return Ok((all, funnel));
     };
     let radius = guided_radius(camera, prior, heights.1, KEYPOINT_SLACK_PX);
     let (w, h) = (size.0 as f64, size.1 as f64);
@@ -229,7 +277,7 @@ pub fn match_frame_guided(
     }
     let descriptors = Descriptors::new(map, features, &predicted)?;
     let all: Vec<usize> = (0..features.len()).collect();
-    let wide = Buckets::new(&predicted, size, radius);
+    let wide = Buckets::new(&predicted, size, radius, options.distinct_px);
     let mut scan = Scan::new(features.len(), predicted.len());
     let batch = options.coarse_features;
     let mut aligned = None;
@@ -241,7 +289,7 @@ pub fn match_frame_guided(
         let centre = Vector2::new(camera.cx, camera.cy);
         for chunk in strongest.chunks(batch) {
             wide.scan(features, chunk, &descriptors, &mut scan);
-            let found = scan.matches(options);
+            let (found, _) = scan.matches(options);
             if found.len() < COARSE_PAIRS && scan.scanned < features.len() {
                 continue;
             }
@@ -255,14 +303,21 @@ pub fn match_frame_guided(
             }
         }
     }
-    let found = match aligned {
+    let mut funnel = MatchFunnel {
+        predicted_landmarks: predicted.len(),
+        radius_px: radius,
+        aligned: aligned.is_some(),
+        ..MatchFunnel::default()
+    };
+    let (found, counts) = match aligned {
         Some(a) => {
             let moved: Vec<(usize, Vector2<f64>)> = predicted
                 .iter()
                 .map(|&(i, c)| (i, a.similarity.apply(&c)))
                 .collect();
             let fine_radius = (3.0 * a.rms_px).max(ALIGN_THRESHOLD_PX) + KEYPOINT_SLACK_PX;
-            let fine = Buckets::new(&moved, size, fine_radius.min(radius));
+            funnel.radius_px = fine_radius.min(radius);
+            let fine = Buckets::new(&moved, size, funnel.radius_px, options.distinct_px);
             let mut scan = Scan::new(features.len(), moved.len());
             fine.scan(features, &all, &descriptors, &mut scan);
             scan.matches(options)
@@ -274,8 +329,10 @@ pub fn match_frame_guided(
             scan.matches(options)
         }
     };
+    (funnel.with_candidates, funnel.ratio_passed) = counts;
+    funnel.mutual_passed = found.len();
     let landmark_of = |k: usize| predicted[k].0;
-    Ok(found
+    let found = found
         .into_iter()
         .map(|m| {
             let index = landmark_of(m.k);
@@ -291,7 +348,8 @@ pub fn match_frame_guided(
                 },
             }
         })
-        .collect())
+        .collect();
+    Ok((found, funnel))
 }
 
 /// Slack for keypoint localisation added to every search radius, px.
@@ -370,6 +428,8 @@ impl<'a> Descriptors<'a> {
 struct Buckets<'a> {
     points: &'a [(usize, Vector2<f64>)],
     radius: f64,
+    /// [`FrameMatchOptions::distinct_px`], squared.
+    distinct_sq: f64,
     cell: f64,
     columns: usize,
     rows: usize,
@@ -388,7 +448,12 @@ struct BestMatch {
 }
 
 impl<'a> Buckets<'a> {
-    fn new(points: &'a [(usize, Vector2<f64>)], size: (usize, usize), radius: f64) -> Self {
+    fn new(
+        points: &'a [(usize, Vector2<f64>)],
+        size: (usize, usize),
+        radius: f64,
+        distinct_px: f64,
+    ) -> Self {
         let cell = radius.max(KEYPOINT_SLACK_PX);
         let (w, h) = (size.0 as f64, size.1 as f64);
         let columns = ((w + 2.0 * radius) / cell).ceil() as usize + 1;
@@ -396,6 +461,7 @@ impl<'a> Buckets<'a> {
         let mut b = Self {
             points,
             radius,
+            distinct_sq: distinct_px * distinct_px,
             cell,
             columns,
             rows,
@@ -433,6 +499,15 @@ impl<'a> Buckets<'a> {
             .then(|| cy as usize * self.columns + cx as usize)
     }
 
+    /// Whether predicted landmarks `a` and `b` are one ground point for the
+    /// ratio test (never with `distinct_px` 0; `usize::MAX` is no landmark).
+    #[inline]
+    fn same_place(&self, a: usize, b: usize) -> bool {
+        a != usize::MAX
+            && b != usize::MAX
+            && (self.points[a].1 - self.points[b].1).norm_squared() < self.distinct_sq
+    }
+
     /// Compares each of the features `which` with the predicted landmarks
     /// within the radius of it, into `scan`.
     fn scan(
@@ -446,7 +521,9 @@ impl<'a> Buckets<'a> {
         for &fi in which {
             let p = &features.points[fi];
             let (cx, cy) = self.cell_of(p);
-            let mut entry = (f32::INFINITY, f32::INFINITY, usize::MAX);
+            // Best (d1, k1) and runner-up (d2, k2) among other places.
+            let (mut d1, mut k1, mut d2, mut k2) =
+                (f32::INFINITY, usize::MAX, f32::INFINITY, usize::MAX);
             for yy in (cy - 1).max(0)..=(cy + 1).min(self.rows as isize - 1) {
                 for xx in (cx - 1).max(0)..=(cx + 1).min(self.columns as isize - 1) {
                     let c = yy as usize * self.columns + xx as usize;
@@ -455,10 +532,18 @@ impl<'a> Buckets<'a> {
                             continue;
                         }
                         let d = descriptors.distance(fi, k);
-                        if d < entry.0 {
-                            entry = (d, entry.0, k);
-                        } else if d < entry.1 {
-                            entry.1 = d;
+                        if d < d1 {
+                            // The old best stays in the running only as another place;
+                            // a runner-up at the new best's place drops out.
+                            if !self.same_place(k, k1) {
+                                (d2, k2) = (d1, k1);
+                            }
+                            if self.same_place(k, k2) {
+                                (d2, k2) = (f32::INFINITY, usize::MAX);
+                            }
+                            (d1, k1) = (d, k);
+                        } else if d < d2 && !self.same_place(k, k1) {
+                            (d2, k2) = (d, k);
                         }
                         if d < scan.best_feature_of[k].0 {
                             scan.best_feature_of[k] = (d, fi);
@@ -466,7 +551,7 @@ impl<'a> Buckets<'a> {
                     }
                 }
             }
-            scan.per_feature[fi] = entry;
+            scan.per_feature[fi] = (d1, d2, k1);
             scan.seen[fi] = true;
             scan.scanned += 1;
         }
@@ -495,17 +580,24 @@ impl Scan {
 
     /// Of the features scanned, those whose nearest landmark passes the
     /// ratio test and (with `mutual`) has them as its own nearest of those
-    /// scanned; in feature order.
-    fn matches(&self, options: &FrameMatchOptions) -> Vec<BestMatch> {
+    /// scanned, in feature order; and how many had a candidate and how many
+    /// of those passed the ratio test.
+    fn matches(&self, options: &FrameMatchOptions) -> (Vec<BestMatch>, (usize, usize)) {
         let ratio = options.descriptors.ratio;
-        (0..self.per_feature.len())
+        let (mut with_candidates, mut ratio_passed) = (0, 0);
+        let found = (0..self.per_feature.len())
             .filter(|&fi| self.seen[fi])
             .filter_map(|fi| {
                 let (d1, d2, k) = self.per_feature[fi];
-                // d1 >= ratio * d2 fails the ratio test (an infinite d2, a lone candidate, passes).
-                if k == usize::MAX || d1 >= ratio * d2 {
+                if k == usize::MAX {
                     return None;
                 }
+                with_candidates += 1;
+                // d1 >= ratio * d2 fails the ratio test (an infinite d2, a lone candidate, passes).
+                if d1 >= ratio * d2 {
+                    return None;
+                }
+                ratio_passed += 1;
                 if options.descriptors.mutual && self.best_feature_of[k].1 != fi {
                     return None;
                 }
@@ -516,7 +608,8 @@ impl Scan {
                     d2,
                 })
             })
-            .collect()
+            .collect();
+        (found, (with_candidates, ratio_passed))
     }
 }
 

@@ -121,15 +121,19 @@ fn rendered_frames_give_fixes_at_the_nominal_altitude() {
     assert!(ok + 1 >= frames, "{ok}/{frames}");
 }
 
-/// Coarse to fine (`FrameMatchOptions::coarse_features`) on the same frames
-/// and priors as one pass: the prior 20 m off per axis, its attitude off by
-/// 2 degrees per axis (so the strongest points' matches must first find a
-/// shift, a turn and the keystone a tilt makes), stated at 3 degrees. It
-/// must find as many right matches (within 3 px of the landmark seen from
-/// the true pose) and as many fixes, in a window a few pixels wide instead
-/// of about 130.
+/// Guided matching's variants on the same frames and priors: the prior 20 m
+/// off per axis, its attitude off by 2 degrees per axis (so coarse to
+/// fine's strongest points must first find a shift, a turn and the keystone
+/// a tilt makes), stated at 3 degrees.
+/// - Coarse to fine (`FrameMatchOptions::coarse_features`) must find as many
+///   right matches (within 3 px of the landmark seen from the true pose) and
+///   as many fixes as one pass, in a window a few pixels wide instead of
+///   about 130.
+/// - `distinct_px` (the ratio test compares a feature's best candidate with
+///   the best of another place) must find more right matches without
+///   letting in more wrong ones than right ones it adds.
 #[test]
-fn coarse_to_fine_matching_finds_what_one_pass_finds() {
+fn guided_matching_variants_find_what_one_pass_finds() {
     let world = generate_world(&spec(), &|_, _| {}).unwrap();
     let options = BuildOptions {
         detector: DetectorKind::Orb,
@@ -141,19 +145,31 @@ fn coarse_to_fine_matching_finds_what_one_pass_finds() {
     let mut detector = Detector::new(DetectorKind::Orb, 1500).unwrap();
     let mut rng = rng_for("coarse_to_fine");
     let heights = world.height_range();
-    let one_pass = FrameMatchOptions::default();
-    let coarse = FrameMatchOptions {
-        coarse_features: lodestar_mapdb::matching::COARSE_FEATURES,
-        ..Default::default()
-    };
+    let variants = [
+        ("one pass", FrameMatchOptions::default()),
+        (
+            "coarse to fine",
+            FrameMatchOptions {
+                coarse_features: lodestar_mapdb::matching::COARSE_FEATURES,
+                ..Default::default()
+            },
+        ),
+        (
+            "distinct places",
+            FrameMatchOptions {
+                distinct_px: 3.0,
+                ..Default::default()
+            },
+        ),
+    ];
     let frames = 20;
-    // Per option: fixes within 15 m and 1 degree, right matches, all matches.
-    let mut tally = [(0usize, 0usize, 0usize); 2];
+    // Per variant: fixes within 15 m and 1 degree, right matches, all matches.
+    let mut tally = [(0usize, 0usize, 0usize); 3];
     let mut frame = vec![0u8; 640 * 480];
     for _ in 0..frames {
         let (truth, prior) = pose_and_prior(&world, &mut rng, 1.0);
         renderer.render(&truth, &mut frame).unwrap();
-        for (options, t) in [&one_pass, &coarse].into_iter().zip(&mut tally) {
+        for ((_, options), t) in variants.iter().zip(&mut tally) {
             let found = frame_correspondences(
                 &mut detector,
                 &map,
@@ -186,11 +202,10 @@ fn coarse_to_fine_matching_finds_what_one_pass_finds() {
             }
         }
     }
-    let [(fix1, right1, all1), (fix2, right2, all2)] = tally;
-    println!(
-        "one pass: {fix1}/{frames} fixes, {right1} right of {all1} matches; \
-         coarse to fine: {fix2}/{frames} fixes, {right2} right of {all2}"
-    );
+    for ((name, _), (fixes, right, all)) in variants.iter().zip(&tally) {
+        println!("{name}: {fixes}/{frames} fixes, {right} right of {all} matches");
+    }
+    let [(fix1, right1, all1), (fix2, right2, _), (fix3, right3, all3)] = tally;
     assert!(
         fix2 + 1 >= fix1,
         "fixes: one pass {fix1}, coarse to fine {fix2}"
@@ -198,6 +213,18 @@ fn coarse_to_fine_matching_finds_what_one_pass_finds() {
     assert!(
         right2 as f64 >= 0.95 * right1 as f64,
         "right matches: one pass {right1}, coarse to fine {right2}"
+    );
+    assert!(fix3 + 1 >= fix1, "fixes: one pass {fix1}, distinct {fix3}");
+    assert!(
+        right3 as f64 >= 1.2 * right1 as f64,
+        "right matches: one pass {right1}, distinct places {right3}"
+    );
+    let (wrong1, wrong3) = (all1 - right1, all3 - right3);
+    assert!(
+        wrong3 - wrong1.min(wrong3) <= right3 - right1,
+        "distinct places: {} more wrong matches for {} more right ones",
+        wrong3 as i64 - wrong1 as i64,
+        right3 - right1
     );
 }
 

@@ -284,6 +284,17 @@ pub struct Matches {
     pub _pad: [u8; 7],
     /// Tick of the estimate the prediction came from.
     pub prior_tick: u64,
+    /// Guided matching: map landmarks projected into the predicted image.
+    pub predicted_landmarks: u32,
+    /// Guided matching: features with a predicted landmark within the search radius.
+    pub with_candidates: u32,
+    /// Guided matching: of those, the ones that passed the ratio test (the
+    /// mutual check then leaves `count`, before the cap at [`MAX_CORRESPONDENCES`]).
+    pub ratio_passed: u32,
+    /// Padding.
+    pub _pad2: u32,
+    /// Scale the frame was resized by before detection (1: full resolution).
+    pub detection_scale: f64,
     /// The correspondences, best first.
     pub correspondences: [CorrespondenceMsg; MAX_CORRESPONDENCES],
 }
@@ -297,6 +308,11 @@ impl Default for Matches {
             guided: 0,
             _pad: [0; 7],
             prior_tick: 0,
+            predicted_landmarks: 0,
+            with_candidates: 0,
+            ratio_passed: 0,
+            _pad2: 0,
+            detection_scale: 1.0,
             correspondences: [CorrespondenceMsg::default(); MAX_CORRESPONDENCES],
         }
     }
@@ -395,6 +411,10 @@ pub struct Fix {
     pub attitude_covariance: [[f64; 3]; 3],
     /// RMS reprojection error of the inliers, px.
     pub rms_px: f64,
+    /// Bit `i` (word `i / 64`, bit `i % 64`) set: correspondence `i` of the
+    /// frame's [`Matches`] is an inlier of the pose. For the evaluator's
+    /// Cramér-Rao bound of the fix (its inliers at the true pose).
+    pub inlier_mask: [u64; MAX_CORRESPONDENCES / 64],
     /// Bearings to a spread of inliers.
     pub bearings: [BearingMsg; MAX_BEARINGS],
 }
@@ -414,6 +434,7 @@ impl Default for Fix {
             centre_covariance: [[0.0; 3]; 3],
             attitude_covariance: [[0.0; 3]; 3],
             rms_px: 0.0,
+            inlier_mask: [0; MAX_CORRESPONDENCES / 64],
             bearings: [BearingMsg::default(); MAX_BEARINGS],
         }
     }
@@ -428,6 +449,19 @@ impl Fix {
     /// The status, if known.
     pub fn status(&self) -> Option<FixStatus> {
         FixStatus::from_raw(self.status)
+    }
+
+    /// Marks correspondence `i` of the frame's matches as an inlier
+    /// (indices at or beyond [`MAX_CORRESPONDENCES`] are ignored).
+    pub fn mark_inlier(&mut self, i: usize) {
+        if i < MAX_CORRESPONDENCES {
+            self.inlier_mask[i / 64] |= 1 << (i % 64);
+        }
+    }
+
+    /// Whether correspondence `i` of the frame's matches is an inlier.
+    pub fn is_inlier(&self, i: usize) -> bool {
+        i < MAX_CORRESPONDENCES && self.inlier_mask[i / 64] & (1 << (i % 64)) != 0
     }
 }
 
@@ -552,12 +586,17 @@ pub struct Truth {
     pub deadline_misses: u64,
     /// Tick of the last command applied.
     pub command_tick: u64,
+    /// The true camera attitude `A` (world to camera, row-major) of the
+    /// frame rendered at this tick; all zero when none was rendered (a tick
+    /// without a frame, or a replay).
+    pub camera_rotation: [[f64; 3]; 3],
 }
 
 impl Validate for Truth {
     fn validate(&self) -> Result<(), Invalid> {
         check_version(&self.stamp)?;
         finite("truth.state", &self.state)?;
+        finite_matrix("truth.camera_rotation", &self.camera_rotation)?;
         finite("truth.reference", &self.reference)
     }
 }

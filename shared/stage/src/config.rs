@@ -152,6 +152,12 @@ pub struct PipelineConfig {
     /// it (scenario key `coarse_to_fine`; see `lodestar_mapdb::matching`).
     #[serde(default)]
     pub coarse_to_fine: bool,
+    /// Guided matching's ratio test: candidates predicted within this many
+    /// pixels of a feature's best are one ground point, not its runner-up
+    /// (scenario key `match_distinct_px`; 0: off;
+    /// `lodestar_mapdb::FrameMatchOptions::distinct_px`).
+    #[serde(default)]
+    pub match_distinct_px: f64,
     /// Pixel noise assumed by the gate and the bearing noise, px.
     pub pixel_sigma: f64,
     /// Map landmark errors, m.
@@ -572,6 +578,13 @@ impl PipelineConfig {
             bail!("pkf_form '{}': expected range or paper", self.pkf_form);
         }
         positive("pixel_sigma", self.pixel_sigma, 1000.0, "px")?;
+        if !(self.match_distinct_px.is_finite() && (0.0..=100.0).contains(&self.match_distinct_px))
+        {
+            bail!(
+                "match_distinct_px = {}: expected 0 to 100 px",
+                self.match_distinct_px
+            );
+        }
         for (i, s) in self.landmark_sigma.iter().enumerate() {
             positive(&format!("landmark_sigma[{i}]"), *s, 1e4, "m")?;
         }
