@@ -61,11 +61,13 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
     );
 
     // The plain flight: every frame served by every stage, none lost, and the
-    // accuracy with images in the loop. Measured on this flight: position
-    // RMSE 8.4 m, tracking RMSE 8.3 m, largest error 25.5 m, ANEES 0.67 (6.9-9.0 m
-    // and ANEES 0.99-1.40 over the whole route for seeds 1-3). The bounds
-    // leave about 1.5x; taking each fix's bearings one at a time (RMSE 15.1 m,
-    // tracking 19.8 m, ANEES 4.9 here) fails them. ANEES within [0.3, 2]: honest,
+    // accuracy with images in the loop. Measured on this flight (2026-12-17,
+    // the 16x12 grid and `match_distinct_px = 3`): position RMSE 5.95 m,
+    // tracking RMSE 6.10 m, largest error 14.7 m, ANEES 0.84 (one pass
+    // without the grid: 9.04, 9.28, 21.8 m, 0.82; the whole route at two
+    // seeds is tests/tests/accuracy.rs). The bounds leave 1.5-2x; taking
+    // each fix's bearings one at a time (RMSE 15.1 m, tracking 19.8 m, ANEES
+    // 4.9 before the grid) fails them. ANEES within [0.3, 2]: honest,
     // allowing for the few independent samples a 32 s flight's errors hold.
     let r = report(&plain);
     assert_eq!(r["mode"], "lockstep");
@@ -94,8 +96,8 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
     assert!(num(&a["tracking_rmse_m"]) <= 12.0, "{a}");
     assert!(num(&a["max_position_error_m"]) <= 40.0, "{a}");
     assert!((0.3..=2.0).contains(&num(&a["anees"])), "{a}");
-    // Most frames over the map give a fix (measured: 272 of 321, 85%; 0.7
-    // leaves about 1.2x).
+    // Most frames over the map give a fix (measured: 307 of 321, 96%; 284
+    // without the grid; 0.7 leaves about 1.35x).
     assert!(num(&a["fixes"]) >= 0.7 * 321.0, "{a}");
     // Control times every command from its frame's capture: one per tick.
     assert!(num(&r["end_to_end"]["count"]) >= 321.0, "{r}");
@@ -144,7 +146,7 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
 
 /// Every accepted fix has its Cramér-Rao bound (from its own inliers at the
 /// true pose), and the fixes' errors are near it. Measured on this flight:
-/// median |error| / sqrt(tr CRB) 1.20, 95th percentile 2.68 (1.25 and 2.69
+/// median |error| / sqrt(tr CRB) 1.15, 95th percentile 2.38 (1.28 and 2.86
 /// on 60 s of seed 8675309). A centre error exactly at its bound would give
 /// a median of 0.89 (the median of a chi-square of 3 over 3, square-rooted),
 /// so a median under 0.6 means a bound too loose (the wrong noise or

@@ -145,7 +145,12 @@ fn distort_dataset(dir: &Path, camera: &CameraCalibration) {
 fn a_recorded_flight_replays_as_the_live_flight_and_through_a_distorted_lens() {
     let dir = scratch("flight");
     let live_scenario = scenario(&dir, "live", None);
-    let seconds = 10.0; // 101 ticks
+    // 30 s, 301 ticks: long enough that the median fix error of a flight
+    // is a property of the lens, not of where along the route it happens
+    // to stop (at 10 s, 90 fixes, the medians of the same flight through
+    // two lenses drifted 15-36% apart with the settings alone).
+    let seconds = 30.0;
+    let ticks = (seconds * 10.0) as usize + 1;
     let (live, recorded) = (dir.join("live"), dir.join("recorded"));
     // The live flight and its recording at once: lockstep makes each the same whatever the load.
     let live_child = spawn(run(&live_scenario, &live, "live", seconds));
@@ -172,7 +177,7 @@ fn a_recorded_flight_replays_as_the_live_flight_and_through_a_distorted_lens() {
         assert!(recorded.join(f).exists(), "record wrote no {f}");
     }
     let pngs = std::fs::read_dir(recorded.join("frames")).unwrap().count();
-    assert_eq!(pngs, 101, "a lossless PNG per frame");
+    assert_eq!(pngs, ticks, "a lossless PNG per frame");
 
     // Three replays at once: as recorded; through a lens with k1 = -0.2;
     // with one frame gone and no truth.
@@ -229,7 +234,7 @@ fn a_recorded_flight_replays_as_the_live_flight_and_through_a_distorted_lens() {
     // 1 mm: the flight is the same computation on the same pixels; the
     // trace's 4 decimals are the only difference allowed.
     let (a, b) = (trace(&live), trace(&outs[0]));
-    assert_eq!(a.len(), 101);
+    assert_eq!(a.len(), ticks);
     assert_eq!(b.len(), a.len(), "replay flew another number of ticks");
     let mut fixes = 0;
     for (x, y) in a.iter().zip(&b) {
@@ -273,10 +278,15 @@ fn a_recorded_flight_replays_as_the_live_flight_and_through_a_distorted_lens() {
     assert_eq!(rl["accuracy"]["fixes"], rr["accuracy"]["fixes"]);
     assert!(rr["accuracy"]["position_rmse_m"].is_number(), "{rr}");
 
-    // Distorted lens: the fixes as accurate as without distortion, within
-    // 20% (two bilinear resamplings blur the frame a little; measured: median
-    // fix error 19.9 against 18.6 m, 82 against 87 fixes). Fewer than 80% of
-    // the fixes would mean the undistortion lost the lens's edges.
+    // Distorted lens: the fixes within 1.5x the pinhole's median error. The
+    // lens (k1 = -0.2, k2 = 0.05; the frame's corners at 0.72 of the focal
+    // length) images its edges at 0.70 of a pinhole's pixel density, so
+    // points there localise up to 1/0.70 = 1.43x worse once undistorted, and
+    // the two bilinear resamplings blur the rest a little. Measured over
+    // these 30 s: 11.15 against 8.42 m (1.32x), 273 against 287 fixes; with
+    // the 1x1 grid and no `match_distinct_px`, 19.1 against 14.5 m (1.32x).
+    // Undistortion left off gives 60-68 m (7x) and a quarter of the fixes.
+    // Fewer than 80% of the fixes would mean it lost the lens's edges.
     let rd = report(&outs[1]);
     let median = |r: &Value| {
         r["accuracy"]["fix_error_median_m"]
@@ -285,7 +295,7 @@ fn a_recorded_flight_replays_as_the_live_flight_and_through_a_distorted_lens() {
     };
     let (plain, dist) = (median(&rr), median(&rd));
     assert!(
-        (dist - plain).abs() <= 0.2 * plain,
+        dist <= 1.5 * plain,
         "fix error median {dist:.2} m through the lens, {plain:.2} m without"
     );
     let count = |r: &Value| r["accuracy"]["fixes"].as_f64().unwrap();
@@ -302,8 +312,8 @@ fn a_recorded_flight_replays_as_the_live_flight_and_through_a_distorted_lens() {
     // no truth: the accuracy figures are null, the latencies are there.
     let rh = report(&outs[2]);
     assert_eq!(rh["stages"]["source"]["dropped_inputs"], 1, "{rh}");
-    assert_eq!(rh["frames"], 100, "{rh}");
-    assert_eq!(rh["ticks"], 101, "{rh}");
+    assert_eq!(rh["frames"], ticks - 1, "{rh}");
+    assert_eq!(rh["ticks"], ticks, "{rh}");
     let log = source_log(&outs[2]);
     assert!(
         log.contains("000050.png"),
@@ -323,7 +333,7 @@ fn a_recorded_flight_replays_as_the_live_flight_and_through_a_distorted_lens() {
         rh["end_to_end"]["p99_us"].is_number() && rh["stages"]["features"]["p99_us"].is_number()
     );
     let h = trace(&outs[2]);
-    assert_eq!(h.len(), 101);
+    assert_eq!(h.len(), ticks);
     assert!(
         h.iter().all(|r| field(r, "est_x").is_some()),
         "an estimate at every tick"

@@ -319,11 +319,13 @@ impl Trace {
 
     /// The report's `accuracy` block: errors of the estimate against the
     /// truth over the whole flight and over the observation areas, tracking
-    /// error against the reference, ANEES (position NEES / 3) and fixes.
+    /// error against the reference, ANEES (position NEES / 3), the NEES of
+    /// each axis alone (`e_i² / P_ii`, 1 when honest) and fixes.
     pub fn accuracy(&self, areas: &[[f64; 4]]) -> Value {
         let (mut sq, mut n, mut sq_obs, mut n_obs, mut max_err) =
             (0.0, 0usize, 0.0, 0usize, 0.0f64);
         let (mut nees, mut n_nees) = (0.0, 0usize);
+        let mut estimate_axis_nees = [0.0; 3];
         let (mut track_sq, mut n_track) = (0.0, 0usize);
         let mut fixes = 0u64;
         let mut fix_errors = Vec::new();
@@ -371,6 +373,9 @@ impl Trace {
                 if m.is_finite() {
                     nees += m;
                     n_nees += 1;
+                    for (i, n) in estimate_axis_nees.iter_mut().enumerate() {
+                        *n += e[i] * e[i] / cov[(i, i)];
+                    }
                 }
             }
         }
@@ -384,12 +389,20 @@ impl Trace {
         let median = quantile(&mut fix_errors, 0.5);
         let bounded = ratios.len();
         let axis_nees = axis_nees.map(|n| finite(n / bounded as f64));
+        let estimate_axis_nees = estimate_axis_nees.map(|s| {
+            finite(if n_nees == 0 {
+                f64::NAN
+            } else {
+                s / n_nees as f64
+            })
+        });
         json!({
             "position_rmse_m": finite(rms(sq, n)),
             "position_rmse_observed_m": finite(rms(sq_obs, n_obs)),
             "max_position_error_m": finite(if n == 0 { f64::NAN } else { max_err }),
             "tracking_rmse_m": finite(rms(track_sq, n_track)),
             "anees": finite(if n_nees == 0 { f64::NAN } else { nees / n_nees as f64 / 3.0 }),
+            "nees_per_axis": estimate_axis_nees,
             "fixes": fixes,
             "estimated_ticks": n,
             "observed_ticks": n_obs,

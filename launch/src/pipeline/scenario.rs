@@ -122,7 +122,7 @@ pub fn default_config() -> PipelineConfig {
         match_resolution: true,
         feature_grid: lodestar_stage::config::default_feature_grid(),
         coarse_to_fine: false,
-        match_distinct_px: 0.0,
+        match_distinct_px: lodestar_stage::config::default_match_distinct_px(),
         pixel_sigma: 1.5,
         // Template features lifted through a 2 m DEM: about a pixel of the
         // 2 m template horizontally, the DEM's interpolation error vertically.

@@ -156,7 +156,7 @@ pub struct PipelineConfig {
     /// pixels of a feature's best are one ground point, not its runner-up
     /// (scenario key `match_distinct_px`; 0: off;
     /// `lodestar_mapdb::FrameMatchOptions::distinct_px`).
-    #[serde(default)]
+    #[serde(default = "default_match_distinct_px")]
     pub match_distinct_px: f64,
     /// Pixel noise assumed by the gate and the bearing noise, px.
     pub pixel_sigma: f64,
@@ -368,15 +368,22 @@ impl MavlinkConfig {
     }
 }
 
-/// The default `feature_grid`: one cell, the frame's strongest points.
-/// A grid pins the attitude and so the centre where the frames are far up
-/// (`scenarios/sentinel2.toml` uses 16x12: its fixes' horizontal error
-/// drops from 24.1 to 17.7 m RMS at the same 2500 points, `cargo bench -p
-/// lodestar-bench --bench fix_study`), but through an undistorted lens it
-/// picks the stretched, blurred edges' weak points (the replay test's fix
-/// error went from 12.5 to 16.5 m with it), so it is not the default.
+/// The default `feature_grid`: 16x12 cells. Points spread over the whole
+/// frame pin the attitude, and so the centre, that the strongest points
+/// alone (`[1, 1]`, clustered on the most textured ground) leave to the
+/// tilt-shift ambiguity. With `match_distinct_px = 3`, measured in
+/// docs/accuracy.md: default route, whole, lockstep, seed 1: fix error
+/// median 9.0 -> 6.6 m, observed RMSE 6.37 -> 4.78 m; Sentinel-2 (2500
+/// points): horizontal fix error 24.1 -> 17.7 m RMS.
 pub fn default_feature_grid() -> [usize; 2] {
-    [1, 1]
+    [16, 12]
+}
+
+/// The default `match_distinct_px`, px: the ransac stage's inlier
+/// threshold (two candidates closer than it would both be inliers of the
+/// true pose, so they are one ground point, not rivals).
+pub fn default_match_distinct_px() -> f64 {
+    3.0
 }
 
 /// The Foxglove bridge's settings: a live WebSocket server, an MCAP
