@@ -71,6 +71,7 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         kill_at: Vec::new(),
         paced: false,
         stall_timeout: 10.0,
+        spares: true,
         build_missing: true,
         check: false,
     };

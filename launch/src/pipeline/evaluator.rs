@@ -127,6 +127,17 @@ impl Trace {
             .count() as u64
     }
 
+    /// Frames of ticks in `[from, to]` (every `frame_every`-th tick has one)
+    /// that were never captured (the source was down) or never produced a
+    /// fix: what an outage cost.
+    pub fn outage_lost_frames(&self, from: u64, to: u64, frame_every: u32) -> u64 {
+        let every = u64::from(frame_every.max(1));
+        self.ticks
+            .range(from..=to)
+            .filter(|(k, r)| r.flown && *k % every == 0 && (!r.has_frame || r.fix.is_none()))
+            .count() as u64
+    }
+
     /// Command deadline misses of the source in `[from, to]`.
     pub fn misses_between(&self, from: u64, to: u64) -> u64 {
         let at = |k: u64| {

@@ -33,6 +33,8 @@ pub struct LaunchOptions {
     pub kill_at: Vec<(String, u64)>,
     /// Seconds without progress before the run is stopped (`--stall-timeout`).
     pub stall_timeout_s: f64,
+    /// Whether each stage gets a warm spare (`--spares on|off`).
+    pub spares: bool,
 }
 
 /// Once the source has ended the flight, how long the last messages have to come in.
@@ -87,7 +89,7 @@ impl<'a> Launcher<'a> {
     ) -> Result<Self> {
         let mut recorder = Recorder::new(bus, doorbell, config)?;
         let names = STAGES.iter().map(|s| s.to_string()).collect();
-        let mut supervisor = Supervisor::new(bus, names, config, &args.cores)?;
+        let mut supervisor = Supervisor::new(bus, names, config, &args.cores, args.spares)?;
         supervisor.start_all(&mut recorder)?;
         let flight_start = now_ns();
         eprintln!(
@@ -116,7 +118,8 @@ impl<'a> Launcher<'a> {
     /// Serves the flight until it ends: on each wake-up, takes in what
     /// arrived, queues the swaps asked for and due, makes the kills due,
     /// deals with processes that ended, moves the swap or restart in
-    /// progress on, checks for a stall and starts the next swap or restart.
+    /// progress on, checks for a stall, starts the next swap or restart and,
+    /// when none is left, replaces the spares promoted.
     fn serve(&mut self) -> Result<Ending> {
         loop {
             let busy = self.supervisor.in_operation() || self.over();
@@ -138,6 +141,13 @@ impl<'a> Launcher<'a> {
             }
             if !self.over() {
                 self.supervisor.begin_next(tick)?;
+                // A promoted spare is up already: hand over on this wake-up.
+                if self.supervisor.advance(&self.recorder, self.config)? {
+                    self.watchdog.reset(now_ns());
+                }
+                if self.supervisor.idle() {
+                    self.supervisor.ensure_spares()?;
+                }
             }
             // The flight is over: let the last messages through, then stop everyone.
             if let Some(at) = self.supervisor.flight_over_at() {

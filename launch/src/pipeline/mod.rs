@@ -9,6 +9,7 @@
 //! the flight gave (the `evaluator`'s figures).
 
 pub mod bootstrap;
+pub mod child_exits;
 pub mod evaluator;
 pub mod launcher;
 pub mod plots;

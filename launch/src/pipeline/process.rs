@@ -35,6 +35,27 @@ impl StageProcess {
         unsafe { libc::kill(self.child.id() as i32, signal) };
     }
 
+    /// Sets the nice value of every thread of it (nice is per thread on
+    /// Linux); lowering it needs CAP_SYS_NICE or a high enough RLIMIT_NICE.
+    pub fn renice(&self, nice: i32) -> Result<()> {
+        let pid = self.child.id();
+        let tasks = format!("/proc/{pid}/task");
+        let entries = std::fs::read_dir(&tasks).with_context(|| format!("cannot list {tasks}"))?;
+        for entry in entries.flatten() {
+            let Ok(tid) = entry.file_name().to_string_lossy().parse::<libc::id_t>() else {
+                continue;
+            };
+            // SAFETY: setpriority(2) on a thread of our child; at worst it fails.
+            if unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, nice) } != 0 {
+                anyhow::bail!(
+                    "cannot set nice {nice} on thread {tid} of pid {pid}: {}",
+                    std::io::Error::last_os_error()
+                );
+            }
+        }
+        Ok(())
+    }
+
     /// The last lines of its log, for error messages.
     pub fn log_tail(&self) -> String {
         let text = std::fs::read_to_string(&self.log).unwrap_or_default();
@@ -68,6 +89,22 @@ pub fn default_binary(stage: &str) -> Result<PathBuf> {
     Ok(path)
 }
 
+/// How a process is started: serving at once or in standby, and at what
+/// nice value.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Start {
+    /// Serves at once (instance 0 of each stage).
+    Active,
+    /// Attaches and waits for a hand-over (a swap's or restart's successor).
+    Standby,
+    /// A warm spare: standby at nice [`SPARE_NICE`], so that loading it
+    /// yields the CPUs to the stages in flight; promoted, it is reniced to 0.
+    Spare,
+}
+
+/// The nice value a spare loads and waits at.
+pub const SPARE_NICE: i32 = 10;
+
 /// Starts `binary` as instance `instance` of `stage`, pinned to `cores`, its
 /// output going to `DIR/logs/STAGE-INSTANCE.log`.
 pub fn spawn(
@@ -77,8 +114,10 @@ pub fn spawn(
     config: &Path,
     out: &Path,
     cores: &[usize],
-    standby: bool,
+    start: Start,
 ) -> Result<StageProcess> {
+    let standby = start != Start::Active;
+    let nice = if start == Start::Spare { SPARE_NICE } else { 0 };
     let logs = out.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("cannot create {}", logs.display()))?;
     let log = logs.join(format!("{stage}-{instance}.log"));
@@ -101,6 +140,14 @@ pub fn spawn(
         cmd.pre_exec(move || {
             // A stage does not outlive its launcher.
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            // The launcher blocks SIGCHLD (it reads it from a signalfd): not the stage.
+            let mut unblock: libc::sigset_t = std::mem::zeroed();
+            libc::sigemptyset(&mut unblock);
+            libc::sigaddset(&mut unblock, libc::SIGCHLD);
+            libc::pthread_sigmask(libc::SIG_UNBLOCK, &unblock, std::ptr::null_mut());
+            if nice != 0 {
+                libc::setpriority(libc::PRIO_PROCESS, 0, nice);
+            }
             let mut set: libc::cpu_set_t = std::mem::zeroed();
             for &c in &cores {
                 libc::CPU_SET(c, &mut set);

@@ -3,8 +3,9 @@
 //! from, the stages' latest stats (a successor's role says when it is up and
 //! when it has taken over), and the requests of `lodestar swap`.
 //!
-//! The launcher sleeps on one WaitSet over all of them (the [`Doorbell`]) and
-//! drains everything on each wake-up; it never polls.
+//! The launcher sleeps on one WaitSet over all of them and its children's
+//! deaths (the [`Doorbell`]) and drains everything on each wake-up; it never
+//! polls.
 
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -20,6 +21,7 @@ use lodestar_stage::bus::Svc;
 use lodestar_stage::metrics::Metrics;
 use lodestar_stage::{Bus, Input, PipelineConfig, Topic};
 
+use super::child_exits::ChildExits;
 use super::evaluator::Trace;
 
 /// The services the launcher listens to.
@@ -41,10 +43,13 @@ const TOPICS: [Topic; 8] = [
 pub struct Doorbell {
     waitset: WaitSet<Svc>,
     listeners: Vec<Listener<Svc>>,
+    /// Rings when a child process ends.
+    child_exits: ChildExits,
 }
 
 impl Doorbell {
-    /// Listeners on the launcher's services of `bus`, and the WaitSet.
+    /// Listeners on the launcher's services of `bus`, the SIGCHLD signalfd
+    /// (SIGCHLD is blocked from here on), and the WaitSet.
     pub fn new(bus: &Bus) -> Result<Self> {
         let listeners = TOPICS
             .iter()
@@ -53,7 +58,11 @@ impl Doorbell {
         let waitset = WaitSetBuilder::new()
             .create::<Svc>()
             .map_err(|e| anyhow!("cannot create the launcher's WaitSet: {e:?}"))?;
-        Ok(Self { waitset, listeners })
+        Ok(Self {
+            waitset,
+            listeners,
+            child_exits: ChildExits::new()?,
+        })
     }
 }
 
@@ -106,6 +115,12 @@ impl<'a> Recorder<'a> {
                     .attach_notification(l)
                     .map_err(|e| anyhow!("cannot attach: {e:?}"))
             })
+            .chain(std::iter::once(
+                doorbell
+                    .waitset
+                    .attach_notification(&doorbell.child_exits)
+                    .map_err(|e| anyhow!("cannot attach the SIGCHLD signalfd: {e:?}")),
+            ))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             doorbell,
@@ -127,7 +142,7 @@ impl<'a> Recorder<'a> {
         })
     }
 
-    /// Sleeps until a message arrives or `timeout` passes.
+    /// Sleeps until a message arrives, a child process ends or `timeout` passes.
     pub fn wait(&self, timeout: Duration) -> Result<Wake> {
         let r = self
             .doorbell
@@ -137,6 +152,7 @@ impl<'a> Recorder<'a> {
         for l in &self.doorbell.listeners {
             let _ = l.try_wait(|_| {});
         }
+        self.doorbell.child_exits.clear();
         Ok(
             if matches!(
                 r,

@@ -175,6 +175,10 @@ pub fn build(
                     "duration_ms": e.duration_ms,
                     "cause": e.cause,
                     "binary": e.binary.display().to_string(),
+                    "promoted_spare": e.promoted,
+                    "detect_to_serving_ms": e.detect_to_serving_ms,
+                    "kill_to_serving_ms": e.kill_to_serving_ms,
+                    "outage": outage(config, trace, &merged, e.at_tick, to),
                 })
             })
             .collect()
@@ -221,6 +225,39 @@ pub fn build(
         "seed": config.seed,
         "run": config.run,
     }))
+}
+
+/// What a swap or restart cost in ticks `[from, to]` (from the tick it began
+/// to five ticks after the take-over): frames lost or never captured, and
+/// the deadline misses of each stage, the source's being its late commands.
+fn outage(
+    config: &PipelineConfig,
+    trace: &Trace,
+    merged: &BTreeMap<String, MergedStage>,
+    from: u64,
+    to: u64,
+) -> Value {
+    let mut misses = serde_json::Map::new();
+    for name in STAGES {
+        let n = if name == "source" {
+            trace.misses_between(from, to)
+        } else {
+            merged.get(name).map_or(0, |m| {
+                m.records
+                    .iter()
+                    .flat_map(|r| &r.missed_ticks)
+                    .filter(|t| (from..=to).contains(*t))
+                    .count() as u64
+            })
+        };
+        misses.insert(name.into(), json!(n));
+    }
+    json!({
+        "from_tick": from,
+        "to_tick": to,
+        "lost_frames": trace.outage_lost_frames(from, to, config.frame_every),
+        "misses": misses,
+    })
 }
 
 /// The per-stage latency table printed at the end of a run.

@@ -53,6 +53,10 @@ pub struct RunArgs {
     /// does not end in it; the message names the stage waited on.
     #[arg(long, default_value_t = 10.0)]
     pub stall_timeout: f64,
+    /// Give each stage a warm spare in standby, promoted when the stage dies
+    /// or is swapped (on|off).
+    #[arg(long, default_value = "on", value_parser = parse_on_off)]
+    pub spares: bool,
     /// Build the world and the map first if they are missing.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub build_missing: bool,
@@ -70,7 +74,16 @@ impl RunArgs {
             swap_at: self.swap_at.clone(),
             kill_at: self.kill_at.clone(),
             stall_timeout_s: self.stall_timeout,
+            spares: self.spares,
         }
+    }
+}
+
+fn parse_on_off(text: &str) -> Result<bool, String> {
+    match text {
+        "on" => Ok(true),
+        "off" => Ok(false),
+        _ => Err(format!("'{text}': expected on or off")),
     }
 }
 

@@ -10,6 +10,13 @@
 //! `requests/NAME` and `handover/NAME`, so an optional process (a bridge)
 //! joins by its name in the list and its binary. One swap or restart runs at
 //! a time; the others wait in a queue, a restart ahead of the swaps.
+//!
+//! Warm spares (on unless `--spares off`): every process has a second
+//! instance of the same binary started at launch, attached in standby at
+//! nice 10, asleep until a hand-over names it. A swap or a restart promotes
+//! it (reniced to 0) instead of starting a process that must first load its
+//! world or map; once the promotion is done a new spare is started in the
+//! background. A spare that dies is replaced (three times at most).
 
 use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
@@ -21,7 +28,7 @@ use lodestar_messages::{padded, Handover, LauncherRequest, Role, StageRequest, S
 use lodestar_stage::{now_ns, Bus, Output, PipelineConfig, Topic};
 
 use super::evaluator::Trace;
-use super::process::{self, describe, StageProcess};
+use super::process::{self, describe, StageProcess, Start};
 use super::recorder::{Recorder, Wake};
 use super::recovery::recovery_handover;
 use super::watchdog::Stall;
@@ -40,6 +47,9 @@ const STOP_GRACE_NS: u64 = 3_000_000_000;
 
 /// The most times one stage may die before the run gives up.
 const MAX_RESTARTS: u32 = 5;
+
+/// The most times one stage's spare may die before the stage goes without one.
+const MAX_SPARE_FAILURES: u32 = 3;
 
 /// What replaces a process.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -81,6 +91,14 @@ pub struct StageEvent {
     pub cause: String,
     /// Binary of the successor.
     pub binary: PathBuf,
+    /// The successor was the stage's warm spare.
+    pub promoted: bool,
+    /// A restart: wall time from the launcher noticing the death to the
+    /// successor serving, ms.
+    pub detect_to_serving_ms: Option<f64>,
+    /// A restart after `--kill-at`: wall time from the SIGKILL to the
+    /// successor serving, ms.
+    pub kill_to_serving_ms: Option<f64>,
 }
 
 /// A swap or restart waiting its turn.
@@ -98,6 +116,8 @@ pub struct Pending {
     pub from: Option<u32>,
     /// Why, in words (as the report's `cause`).
     pub cause: String,
+    /// A restart: when the launcher noticed the death (monotonic ns).
+    pub detected_ns: Option<u64>,
 }
 
 impl Pending {
@@ -110,6 +130,7 @@ impl Pending {
             reply,
             from: None,
             cause,
+            detected_ns: None,
         }
     }
 }
@@ -134,6 +155,8 @@ struct Operation {
     from: u32,
     cause: String,
     reply: Option<u64>,
+    promoted: bool,
+    detected_ns: Option<u64>,
 }
 
 /// A stall and the process it names.
@@ -168,17 +191,28 @@ pub struct Supervisor {
     /// When the source ended the flight (exit 0).
     flight_over_at: Option<u64>,
     events: Vec<StageEvent>,
+    /// Whether each process gets a warm spare.
+    spares_on: bool,
+    /// The warm spare of each process, in standby.
+    spares: BTreeMap<String, StageProcess>,
+    /// How often each process's spare died.
+    spare_failures: BTreeMap<String, u32>,
+    /// Spares of a binary no longer active, told to stop, not yet reaped.
+    retired: Vec<StageProcess>,
+    /// When `kill` SIGKILLed each process, until its restart is done.
+    killed_at: BTreeMap<String, u64>,
 }
 
 impl Supervisor {
     /// A supervisor of the processes `names` (pipeline order, the source
     /// first) of the run `config` describes, pinned to `cores`; it opens their
-    /// request and hand-over ports on `bus`.
+    /// request and hand-over ports on `bus`; with `spares`, each gets a warm spare.
     pub fn new(
         bus: &Bus,
         names: Vec<String>,
         config: &PipelineConfig,
         cores: &[usize],
+        spares: bool,
     ) -> Result<Self> {
         let reply = bus.output(Topic::LauncherReply)?;
         let mut requests = BTreeMap::new();
@@ -204,12 +238,19 @@ impl Supervisor {
             source_spawned: None,
             flight_over_at: None,
             events: Vec::new(),
+            spares_on: spares,
+            spares: BTreeMap::new(),
+            spare_failures: BTreeMap::new(),
+            retired: Vec::new(),
+            killed_at: BTreeMap::new(),
         })
     }
 
     /// Starts instance 0 of every process, the last in the list first, each
     /// once the one before has attached every port (its first stats), the
-    /// source last. On failure every process started is stopped.
+    /// source last; with spares, each process's spare is up in standby before
+    /// the next process starts (the source's before the source). On failure
+    /// every process started is stopped.
     pub fn start_all(&mut self, recorder: &mut Recorder) -> Result<()> {
         let result = self.start_each(recorder);
         if result.is_err() {
@@ -221,8 +262,18 @@ impl Supervisor {
     fn start_each(&mut self, recorder: &mut Recorder) -> Result<()> {
         let started = now_ns();
         for stage in self.names.clone().iter().rev() {
-            let spawned = now_ns();
             let binary = process::default_binary(stage)?;
+            let spare = if self.spares_on {
+                Some(self.spawn_spare(stage, &binary)?)
+            } else {
+                None
+            };
+            if stage == SOURCE {
+                if let Some(i) = spare {
+                    self.wait_up(recorder, stage, i, started)?;
+                }
+            }
+            let spawned = now_ns();
             let p = process::spawn(
                 stage,
                 0,
@@ -230,7 +281,7 @@ impl Supervisor {
                 &self.config_path,
                 &self.out,
                 &self.cores,
-                false,
+                Start::Active,
             )?;
             self.active.insert(stage.clone(), p);
             if stage == SOURCE {
@@ -238,27 +289,92 @@ impl Supervisor {
                 self.source_spawned = Some(spawned);
                 break;
             }
-            loop {
-                if recorder.wait(Duration::from_millis(50))? == Wake::Interrupted {
-                    bail!("interrupted while starting the pipeline");
-                }
-                recorder.drain();
-                if recorder.stats(stage, 0).is_some() {
-                    self.startup_ns.insert(stage.clone(), now_ns() - spawned);
-                    break;
-                }
-                let p = self.active.get_mut(stage).expect("just started");
-                if let Some(status) = p.exited() {
-                    bail!(
-                        "stage {stage} exited during start-up ({}):\n{}",
-                        describe(&status),
-                        p.log_tail()
-                    );
-                }
-                if now_ns() - started > STARTUP_NS {
-                    bail!("stage {stage} did not start within 300 s");
-                }
+            self.wait_up(recorder, stage, 0, started)?;
+            self.startup_ns.insert(stage.clone(), now_ns() - spawned);
+            if let Some(i) = spare {
+                self.wait_up(recorder, stage, i, started)?;
             }
+        }
+        Ok(())
+    }
+
+    /// Starts a spare of `stage` running `binary`; returns its instance.
+    fn spawn_spare(&mut self, stage: &str, binary: &std::path::Path) -> Result<u32> {
+        let instance = self.next_instance;
+        self.next_instance += 1;
+        let p = process::spawn(
+            stage,
+            instance,
+            binary,
+            &self.config_path,
+            &self.out,
+            &self.cores,
+            Start::Spare,
+        )?;
+        self.spares.insert(stage.to_string(), p);
+        Ok(instance)
+    }
+
+    /// Waits during start-up until instance `instance` of `stage` (active or
+    /// spare) has sent its first stats; fails if it exits first or the
+    /// start-up, begun at `started`, takes longer than [`STARTUP_NS`].
+    fn wait_up(
+        &mut self,
+        recorder: &mut Recorder,
+        stage: &str,
+        instance: u32,
+        started: u64,
+    ) -> Result<()> {
+        loop {
+            recorder.drain();
+            if recorder.stats(stage, instance).is_some() {
+                return Ok(());
+            }
+            let p = [self.active.get_mut(stage), self.spares.get_mut(stage)]
+                .into_iter()
+                .flatten()
+                .find(|p| p.instance == instance)
+                .expect("just started");
+            if let Some(status) = p.exited() {
+                bail!(
+                    "stage {stage} (instance {instance}) exited during start-up ({}):\n{}",
+                    describe(&status),
+                    p.log_tail()
+                );
+            }
+            if now_ns() - started > STARTUP_NS {
+                bail!("stage {stage} did not start within 300 s");
+            }
+            if recorder.wait(Duration::from_millis(50))? == Wake::Interrupted {
+                bail!("interrupted while starting the pipeline");
+            }
+        }
+    }
+
+    /// Gives every process without a spare a new one (after a promotion, or
+    /// a spare's death), of the binary it runs, and retires a spare whose
+    /// binary is no longer the active one's (after a swap to another binary).
+    /// Call it when no swap or restart is in progress: the spare loads in the
+    /// background, at nice 10.
+    pub fn ensure_spares(&mut self) -> Result<()> {
+        if !self.spares_on || self.flight_over_at.is_some() {
+            return Ok(());
+        }
+        for stage in self.names.clone() {
+            let Some(binary) = self.active.get(&stage).map(|p| p.binary.clone()) else {
+                continue;
+            };
+            if self.spares.get(&stage).is_some_and(|s| s.binary != binary) {
+                let old = self.spares.remove(&stage).expect("listed");
+                self.send_stop(&stage, old.instance);
+                self.retired.push(old);
+            }
+            let failures = self.spare_failures.get(&stage).copied().unwrap_or(0);
+            if self.spares.contains_key(&stage) || failures >= MAX_SPARE_FAILURES {
+                continue;
+            }
+            let instance = self.spawn_spare(&stage, &binary)?;
+            eprintln!("lodestar: spare of {stage}: starting instance {instance}");
         }
         Ok(())
     }
@@ -310,8 +426,9 @@ impl Supervisor {
     }
 
     /// SIGKILLs the active instance of `stage` (`--kill-at`), a crash to recover from.
-    pub fn kill(&self, stage: &str, tick: u64) {
+    pub fn kill(&mut self, stage: &str, tick: u64) {
         if let Some(p) = self.active.get(stage) {
+            self.killed_at.insert(stage.to_string(), now_ns());
             eprintln!(
                 "lodestar: SIGKILL to {stage} (instance {}) at tick {tick}",
                 p.instance
@@ -323,6 +440,7 @@ impl Supervisor {
     /// Looks at the processes that ended: the source at the end of the
     /// flight, an old instance that handed over, or a crash to recover from.
     pub fn reap(&mut self, tick: u64) -> Result<()> {
+        self.reap_spares(tick);
         let died: Vec<(String, ExitStatus)> = self
             .active
             .iter_mut()
@@ -349,6 +467,30 @@ impl Supervisor {
             self.recover(stage, p, status, tick)?;
         }
         Ok(())
+    }
+
+    /// Drops the spares that died (`ensure_spares` replaces them) and reaps
+    /// the retired ones that left.
+    fn reap_spares(&mut self, tick: u64) {
+        let died: Vec<(String, ExitStatus)> = self
+            .spares
+            .iter_mut()
+            .filter_map(|(stage, p)| p.exited().map(|s| (stage.clone(), s)))
+            .collect();
+        for (stage, status) in died {
+            let p = self.spares.remove(&stage).expect("listed");
+            if self.flight_over_at.is_some() {
+                continue;
+            }
+            *self.spare_failures.entry(stage.clone()).or_insert(0) += 1;
+            eprintln!(
+                "lodestar: the spare of {stage} (instance {}) died at tick {tick} ({}):\n{}",
+                p.instance,
+                describe(&status),
+                p.log_tail()
+            );
+        }
+        self.retired.retain_mut(|p| p.exited().is_none());
     }
 
     /// Crash recovery: instance `dead` of `stage` ended with `status` at
@@ -394,6 +536,7 @@ impl Supervisor {
             reply: None,
             from: Some(dead.instance),
             cause: describe(&status),
+            detected_ns: Some(now_ns()),
         });
         Ok(())
     }
@@ -474,12 +617,22 @@ impl Supervisor {
             duration_ms: (now_ns() - o.started_ns) as f64 / 1e6,
             cause: o.cause.clone(),
             binary: o.successor.binary.clone(),
+            promoted: o.promoted,
+            detect_to_serving_ms: o.detected_ns.map(|d| (now_ns() - d) as f64 / 1e6),
+            kill_to_serving_ms: match o.kind {
+                Change::Restart => self
+                    .killed_at
+                    .remove(&o.stage)
+                    .map(|k| (now_ns() - k) as f64 / 1e6),
+                Change::Swap => None,
+            },
         };
         eprintln!(
-            "lodestar: {} of {} done: instance {} took over at tick {} in {:.0} ms",
+            "lodestar: {} of {} done: instance {}{} took over at tick {} in {:.0} ms",
             event.kind.name(),
             event.stage,
             event.to_instance,
+            if event.promoted { " (the spare)" } else { "" },
             event.done_tick,
             event.duration_ms
         );
@@ -572,6 +725,33 @@ impl Supervisor {
             Some(b) => b,
             None => process::default_binary(&q.stage)?,
         };
+        let from = q
+            .from
+            .or_else(|| self.active.get(&q.stage).map(|p| p.instance))
+            .unwrap_or(0);
+        if let Some(spare) = self.take_spare(&q.stage, &binary) {
+            eprintln!(
+                "lodestar: {} of {} at tick {tick}: promoting the spare, instance {}",
+                q.kind.name(),
+                q.stage,
+                spare.instance
+            );
+            self.operation = Some(Operation {
+                kind: q.kind,
+                stage: q.stage,
+                successor: spare,
+                phase: Phase::Starting,
+                phase_ns: now_ns(),
+                started_ns: now_ns(),
+                at_tick: tick,
+                from,
+                cause: q.cause,
+                reply: q.reply,
+                promoted: true,
+                detected_ns: q.detected_ns,
+            });
+            return Ok(());
+        }
         let instance = self.next_instance;
         self.next_instance += 1;
         eprintln!(
@@ -579,10 +759,6 @@ impl Supervisor {
             q.kind.name(),
             q.stage
         );
-        let from = q
-            .from
-            .or_else(|| self.active.get(&q.stage).map(|p| p.instance))
-            .unwrap_or(0);
         match process::spawn(
             &q.stage,
             instance,
@@ -590,7 +766,7 @@ impl Supervisor {
             &self.config_path,
             &self.out,
             &self.cores,
-            true,
+            Start::Standby,
         ) {
             Ok(successor) => {
                 self.operation = Some(Operation {
@@ -604,6 +780,8 @@ impl Supervisor {
                     from,
                     cause: q.cause,
                     reply: q.reply,
+                    promoted: false,
+                    detected_ns: q.detected_ns,
                 });
                 Ok(())
             }
@@ -625,6 +803,23 @@ impl Supervisor {
         }
     }
 
+    /// The spare of `stage`, out of the spares, if it runs `binary` and is
+    /// alive; reniced to 0 to serve.
+    fn take_spare(&mut self, stage: &str, binary: &std::path::Path) -> Option<StageProcess> {
+        let mut spare = self.spares.remove(stage)?;
+        if spare.binary != binary || spare.exited().is_some() {
+            self.spares.insert(stage.to_string(), spare);
+            return None;
+        }
+        if let Err(e) = spare.renice(0) {
+            eprintln!(
+                "lodestar: the spare of {stage} serves at nice {}: {e:#}",
+                process::SPARE_NICE
+            );
+        }
+        Some(spare)
+    }
+
     /// Stops everything: the successor of a swap or restart in progress
     /// (SIGTERM, SIGKILL after 3 s: a stopped or wedged one ignores SIGTERM),
     /// then every active process.
@@ -643,43 +838,57 @@ impl Supervisor {
         self.stop_all();
     }
 
-    /// Asks every active process to stop, then SIGTERM, then SIGKILL, and reaps them.
+    /// Asks `instance` of `stage` to stop.
+    fn send_stop(&self, stage: &str, instance: u32) {
+        if let Some(out) = self.requests.get(stage) {
+            let _ = out.send(StageRequest {
+                stamp: Stamp::new(0, 0, 0),
+                target_instance: instance,
+                action: StageRequest::STOP,
+                successor: 0,
+                _pad: 0,
+            });
+        }
+    }
+
+    /// Asks every active process and spare to stop, then SIGTERM, then
+    /// SIGKILL, and reaps them.
     fn stop_all(&mut self) {
-        for (stage, p) in self.active.iter() {
-            if let Some(out) = self.requests.get(stage) {
-                let _ = out.send(StageRequest {
-                    stamp: Stamp::new(0, 0, 0),
-                    target_instance: p.instance,
-                    action: StageRequest::STOP,
-                    successor: 0,
-                    _pad: 0,
-                });
-            }
+        let mut all: Vec<(String, StageProcess)> = std::mem::take(&mut self.active)
+            .into_iter()
+            .chain(std::mem::take(&mut self.spares))
+            .collect();
+        all.extend(
+            std::mem::take(&mut self.retired)
+                .into_iter()
+                .map(|p| (String::new(), p)),
+        );
+        for (stage, p) in &all {
+            self.send_stop(stage, p.instance);
         }
         let deadline = now_ns() + STOP_GRACE_NS;
         let mut termed = false;
         loop {
-            let all_done = self.active.values_mut().all(|p| p.exited().is_some());
+            let all_done = all.iter_mut().all(|(_, p)| p.exited().is_some());
             if all_done {
                 break;
             }
             if now_ns() > deadline {
                 if termed {
-                    for p in self.active.values() {
+                    for (_, p) in &all {
                         p.signal(libc::SIGKILL);
                     }
                     break;
                 }
-                for p in self.active.values() {
+                for (_, p) in &all {
                     p.signal(libc::SIGTERM);
                 }
                 termed = true;
             }
             std::thread::sleep(Duration::from_millis(20));
         }
-        for p in self.active.values_mut() {
+        for (_, p) in &mut all {
             let _ = p.child.wait();
         }
-        self.active.clear();
     }
 }

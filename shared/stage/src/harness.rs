@@ -23,7 +23,7 @@ use anyhow::{anyhow, bail, Result};
 use clap::Args;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
-use iceoryx2::waitset::WaitSetRunResult;
+use iceoryx2::waitset::{WaitSetGuard, WaitSetRunResult};
 use iceoryx2_bb_posix::signal::SignalHandler;
 use lodestar_messages::{Handover, Role, StageRequest, StageStats, Stamp, HANDOVER_STATE_LEN};
 
@@ -106,6 +106,9 @@ pub struct Harness {
     standby: bool,
 }
 
+/// The first listeners of a harness: its request and hand-over topics.
+const CONTROL_LISTENERS: usize = 2;
+
 /// Encodes "no tick yet" in a stamp.
 const NO_TICK: u64 = u64::MAX;
 
@@ -172,14 +175,15 @@ impl Harness {
         let waitset = WaitSetBuilder::new()
             .create::<Svc>()
             .map_err(|e| anyhow!("cannot create the WaitSet: {e:?}"))?;
-        let mut guards = Vec::with_capacity(listeners.len());
-        for l in &listeners {
-            guards.push(
-                waitset
-                    .attach_notification(l)
-                    .map_err(|e| anyhow!("cannot attach a listener: {e:?}"))?,
-            );
+        // In standby only the request and hand-over topics wake the process
+        // (a warm spare sleeps through the flight); its inputs are attached
+        // when it takes over.
+        let (control, inputs) = listeners.split_at(CONTROL_LISTENERS);
+        let mut guards = attach(&waitset, control)?;
+        if !standby {
+            guards.extend(attach(&waitset, inputs)?);
         }
+        let mut ever_active = !standby;
         let dir = config.stages_dir();
         let writer = RecordWriter::new(dir.clone());
         let mut housekeeping_at = now_ns();
@@ -251,7 +255,9 @@ impl Harness {
                     if h.successor == me {
                         let last = (h.stamp.tick != NO_TICK).then_some(h.stamp.tick);
                         stage.take_over(last, h.state())?;
+                        guards.extend(attach(&waitset, inputs)?);
                         standby = false;
+                        ever_active = true;
                         role = Role::Active;
                         let _ = stats.send(metrics.snapshot(role));
                     }
@@ -281,15 +287,35 @@ impl Harness {
             if now >= report_at {
                 report_at = now + REPORT_NS;
                 let _ = stats.send(metrics.snapshot(role));
-                writer.offer(&metrics, stage.extra());
+                if ever_active {
+                    writer.offer(&metrics, stage.extra());
+                }
             }
         };
         drop(guards);
         drop(writer); // its last periodic record, before the final one
-        metrics.record(stage.extra()).write(&dir)?;
+                      // A spare that never served has nothing to report.
+        if ever_active {
+            metrics.record(stage.extra()).write(&dir)?;
+        }
         let _ = stats.send(metrics.snapshot(Role::Leaving));
         outcome
     }
+}
+
+/// Attaches each of `listeners` to `waitset`.
+fn attach<'w, 'l>(
+    waitset: &'w WaitSet<Svc>,
+    listeners: &'l [Listener<Svc>],
+) -> Result<Vec<WaitSetGuard<'w, 'l, Svc>>> {
+    listeners
+        .iter()
+        .map(|l| {
+            waitset
+                .attach_notification(l)
+                .map_err(|e| anyhow!("cannot attach a listener: {e:?}"))
+        })
+        .collect()
 }
 
 /// Parses a stage's flags, runs `make` to build the stage on its harness, and

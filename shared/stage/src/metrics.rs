@@ -37,7 +37,11 @@ pub struct Metrics {
     first_tick: Option<u64>,
     last_tick: Option<u64>,
     started_ns: u64,
+    missed_ticks: Vec<u64>,
 }
+
+/// The most missed ticks a record lists (a run of hours keeps the first ones).
+const MAX_MISSED_TICKS: usize = 100_000;
 
 impl Metrics {
     /// Empty recording for `stage` instance `instance` with a deadline of `deadline_ns`.
@@ -58,6 +62,7 @@ impl Metrics {
             first_tick: None,
             last_tick: None,
             started_ns: now_ns(),
+            missed_ticks: Vec::new(),
         }
     }
 
@@ -83,6 +88,9 @@ impl Metrics {
         let missed = age > self.deadline_ns;
         if missed {
             self.deadline_misses += 1;
+            if self.missed_ticks.len() < MAX_MISSED_TICKS {
+                self.missed_ticks.push(tick);
+            }
         }
         missed
     }
@@ -185,6 +193,7 @@ impl Metrics {
             input_age_ns: encode(&self.input_age),
             age_since_capture_ns: encode(&self.publish_age),
             extra,
+            missed_ticks: self.missed_ticks.clone(),
         }
     }
 }
@@ -303,6 +312,10 @@ pub struct StageRecord {
     pub age_since_capture_ns: String,
     /// Stage-specific figures.
     pub extra: serde_json::Value,
+    /// The ticks whose output missed its deadline (the first 100,000): what
+    /// a restart's outage window is checked against. Absent in older records.
+    #[serde(default)]
+    pub missed_ticks: Vec<u64>,
 }
 
 impl StageRecord {
