@@ -35,8 +35,10 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
     let swaps: Vec<&str> = swaps.iter().map(String::as_str).collect();
     let kills: Vec<&str> = kills.iter().map(String::as_str).collect();
     // The three flights at once: lockstep makes each the same whatever the load.
+    // The plain one has no warm spares, the others do (the default): a spare
+    // in standby, and its promotion, must not change the flight either.
     let mut children: Vec<_> = [
-        (&plain, run_name("plain"), &[][..]),
+        (&plain, run_name("plain"), &["--spares", "off"][..]),
         (&swapped, run_name("swapped"), &swaps[..]),
         (&crashed, run_name("crashed"), &kills[..]),
     ]
