@@ -26,13 +26,14 @@ use crate::window::TickWindow;
 /// The service type: inter-process, shared memory.
 pub type Svc = ipc::Service;
 
-/// Publishers one topic allows: two instances of a stage during a swap, the
-/// launcher and a test's injector.
-const MAX_PUBLISHERS: usize = 6;
+/// Publishers one topic allows: the stats topic has every stage's active
+/// instance and its warm spare, a successor and an old instance during a
+/// promotion, the launcher and a test's injector.
+const MAX_PUBLISHERS: usize = 16;
 /// Subscribers one topic allows.
 const MAX_SUBSCRIBERS: usize = 10;
-/// Nodes one topic allows.
-const MAX_NODES: usize = 20;
+/// Nodes one topic allows (every process of a run with its spares, tools and tests).
+const MAX_NODES: usize = 32;
 
 /// A topic of the pipeline.
 #[derive(Clone, Debug, PartialEq, Eq)]
