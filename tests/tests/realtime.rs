@@ -55,7 +55,10 @@ fn late_fixes_are_predicted_through_and_a_killed_source_catches_up() {
         .arg(&out)
         .arg("--run")
         .arg(&run)
-        .args(["--kill-at", "source@30"])
+        // No warm spare: the source must come back the slow way (reloading
+        // the world) and catch up the ticks it missed. tests/restart.rs
+        // covers the spare's promotion.
+        .args(["--kill-at", "source@30", "--spares", "off"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()

@@ -22,7 +22,15 @@ fn each_stage_killed_in_a_realtime_flight_is_serving_again_within_100_ms() {
         .flat_map(|(i, s)| ["--kill-at".to_string(), format!("{s}@{}", 80 + 70 * i)])
         .collect();
     let child = Command::new(binary("lodestar"))
-        .args(["run", "--mode", "realtime", "--seed", "1", "--duration", "45"])
+        .args([
+            "run",
+            "--mode",
+            "realtime",
+            "--seed",
+            "1",
+            "--duration",
+            "45",
+        ])
         .arg("--scenario")
         .arg(&scenario)
         .arg("--out")
