@@ -55,7 +55,7 @@ pub struct RunArgs {
     pub stall_timeout: f64,
     /// Give each stage a warm spare in standby, promoted when the stage dies
     /// or is swapped (on|off).
-    #[arg(long, default_value = "on", value_parser = parse_on_off)]
+    #[arg(long, default_value = "on", value_parser = parse_on_off, action = clap::ArgAction::Set)]
     pub spares: bool,
     /// Build the world and the map first if they are missing.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
