@@ -26,16 +26,20 @@ use crate::window::TickWindow;
 /// The service type: inter-process, shared memory.
 pub type Svc = ipc::Service;
 
-/// Publishers one topic allows: two instances of a stage during a swap, the
-/// launcher and a test's injector.
+/// Publishers one topic allows: a stage's active instance and its warm spare,
+/// a swap's successor of another binary (or, after it, the spare it retires
+/// and the new one), a killed instance not yet cleaned up, the launcher and
+/// a test's injector.
 const MAX_PUBLISHERS: usize = 6;
 /// Publishers the stats topic allows: every process of a run publishes there
-/// (the five stages, the bridges beside them, a swap's successor).
-const MAX_STATS_PUBLISHERS: usize = 16;
+/// (the five stages and the bridges beside them, each with its warm spare:
+/// 14), besides a swap's successor or a retired spare and a killed instance
+/// not yet cleaned up.
+const MAX_STATS_PUBLISHERS: usize = 24;
 /// Subscribers one topic allows.
 const MAX_SUBSCRIBERS: usize = 10;
-/// Nodes one topic allows.
-const MAX_NODES: usize = 20;
+/// Nodes one topic allows (every process of a run with its spares, tools and tests).
+const MAX_NODES: usize = 32;
 
 /// A topic of the pipeline.
 #[derive(Clone, Debug, PartialEq, Eq)]
