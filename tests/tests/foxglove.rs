@@ -263,6 +263,11 @@ fn a_swapped_and_killed_bridge_leaves_the_flight_bit_identical_and_the_recording
         "foxglove@50",
         "--kill-at",
         "foxglove@120",
+        // No warm spare: a promoted spare would record what its
+        // subscriptions buffered while it waited in standby (64 estimates),
+        // which covers the kill, and leave no gap to mark.
+        "--spares",
+        "off",
     ];
     fly_together(
         &scenario,

@@ -35,6 +35,8 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
     let swaps: Vec<&str> = swaps.iter().map(String::as_str).collect();
     let kills: Vec<&str> = kills.iter().map(String::as_str).collect();
     // The three flights at once: lockstep makes each the same whatever the load.
+    // The plain one has no warm spares, the others do (the default): a spare
+    // in standby, and its promotion, must not change the flight either.
     fly_together(
         &scenario,
         seconds,
@@ -42,7 +44,7 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
             Flight {
                 out: &plain,
                 run: run_name("plain"),
-                extra: &[],
+                extra: &["--spares", "off"],
                 what: "plain run",
             },
             Flight {

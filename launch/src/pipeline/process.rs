@@ -35,6 +35,41 @@ impl StageProcess {
         unsafe { libc::kill(self.child.id() as i32, signal) };
     }
 
+    /// Moves the nice value of every thread of it by `delta`, within
+    /// -20..=19. Nice is per thread on Linux and some threads set their own
+    /// (the Foxglove bridge's +10, the replay's prefetch thread's +10), so a
+    /// promoted spare takes off the [`SPARE_NICE`] it was started with
+    /// rather than going to 0. Lowering it needs CAP_SYS_NICE or a high
+    /// enough RLIMIT_NICE.
+    pub fn renice_by(&self, delta: i32) -> Result<()> {
+        let pid = self.child.id();
+        let tasks = format!("/proc/{pid}/task");
+        let entries = std::fs::read_dir(&tasks).with_context(|| format!("cannot list {tasks}"))?;
+        for entry in entries.flatten() {
+            let Ok(tid) = entry.file_name().to_string_lossy().parse::<libc::id_t>() else {
+                continue;
+            };
+            // SAFETY: getpriority(2) and setpriority(2) on a thread of our
+            // child; errno is this thread's. At worst they fail.
+            let (now, set) = unsafe {
+                *libc::__errno_location() = 0;
+                let now = libc::getpriority(libc::PRIO_PROCESS, tid);
+                if now == -1 && *libc::__errno_location() != 0 {
+                    continue; // the thread has ended since the listing
+                }
+                let set = libc::setpriority(libc::PRIO_PROCESS, tid, (now + delta).clamp(-20, 19));
+                (now, set)
+            };
+            if set != 0 {
+                anyhow::bail!(
+                    "cannot move nice {now} by {delta} on thread {tid} of pid {pid}: {}",
+                    std::io::Error::last_os_error()
+                );
+            }
+        }
+        Ok(())
+    }
+
     /// The last lines of its log, for error messages.
     pub fn log_tail(&self) -> String {
         let text = std::fs::read_to_string(&self.log).unwrap_or_default();
@@ -68,6 +103,23 @@ pub fn default_binary(stage: &str) -> Result<PathBuf> {
     Ok(path)
 }
 
+/// How a process is started: serving at once or in standby, and at what
+/// nice value.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Start {
+    /// Serves at once (instance 0 of each stage).
+    Active,
+    /// Attaches and waits for a hand-over (a swap's or restart's successor).
+    Standby,
+    /// A warm spare: standby at nice +[`SPARE_NICE`], so that loading it
+    /// yields the CPUs to the stages in flight; promoted, it is reniced by
+    /// -[`SPARE_NICE`] ([`StageProcess::renice_by`]).
+    Spare,
+}
+
+/// How much nicer than the launcher a spare loads and waits.
+pub const SPARE_NICE: i32 = 10;
+
 /// Starts `binary` as instance `instance` of `stage`, pinned to `cores`, its
 /// output going to `DIR/logs/STAGE-INSTANCE.log`.
 pub fn spawn(
@@ -77,8 +129,10 @@ pub fn spawn(
     config: &Path,
     out: &Path,
     cores: &[usize],
-    standby: bool,
+    start: Start,
 ) -> Result<StageProcess> {
+    let standby = start != Start::Active;
+    let nice = if start == Start::Spare { SPARE_NICE } else { 0 };
     let logs = out.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("cannot create {}", logs.display()))?;
     let log = logs.join(format!("{stage}-{instance}.log"));
@@ -95,12 +149,23 @@ pub fn spawn(
         cmd.arg("--standby");
     }
     let cores = cores.to_vec();
-    // SAFETY: between fork and exec only async-signal-safe calls: prctl, CPU_SET
-    // and sched_setaffinity on the child itself.
+    // SAFETY: between fork and exec only async-signal-safe calls: prctl,
+    // sigset and pthread_sigmask, getpriority and setpriority, CPU_SET and
+    // sched_setaffinity on the child itself.
     unsafe {
         cmd.pre_exec(move || {
             // A stage does not outlive its launcher.
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            // The launcher blocks SIGCHLD (it reads it from a signalfd): not the stage.
+            let mut unblock: libc::sigset_t = std::mem::zeroed();
+            libc::sigemptyset(&mut unblock);
+            libc::sigaddset(&mut unblock, libc::SIGCHLD);
+            libc::pthread_sigmask(libc::SIG_UNBLOCK, &unblock, std::ptr::null_mut());
+            if nice != 0 {
+                // Nicer than the launcher by `nice`, which promotion takes back.
+                let now = libc::getpriority(libc::PRIO_PROCESS, 0);
+                libc::setpriority(libc::PRIO_PROCESS, 0, (now + nice).min(19));
+            }
             let mut set: libc::cpu_set_t = std::mem::zeroed();
             for &c in &cores {
                 libc::CPU_SET(c, &mut set);

@@ -30,7 +30,10 @@ fn append(path: &Path, header: &str) -> Result<BufWriter<File>, DatasetError> {
         .map_err(io(path))?;
     let mut w = BufWriter::new(file);
     if fresh {
+        // Out at once: another process may open the file next and append
+        // (a warm spare of the source opens it before the source does).
         writeln!(w, "{header}").map_err(io(path))?;
+        w.flush().map_err(io(path))?;
     }
     Ok(w)
 }
