@@ -246,8 +246,11 @@ mod tests {
             .spawn()
             .expect("sleep starts");
         let pid = child.id();
-        // Running or asleep, depending on how far it got; never stopped yet.
-        assert!(matches!(process_state(pid), Some("running" | "sleeping")));
+        // Running, asleep, or in uninterruptible wait while exec reads the
+        // binary (seen on a cold page cache), depending on how far it got;
+        // alive and never stopped yet.
+        let first = process_state(pid);
+        assert!(first.is_some() && first != Some("stopped"), "{first:?}");
         // SAFETY: kill(2) on the child this test started.
         unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
         // The stop takes effect asynchronously: up to a second.
