@@ -341,10 +341,16 @@ fn a_swapped_and_killed_bridge_leaves_the_flight_bit_identical_and_the_recording
             "tick {t} is missing from the recording but in no gap {gaps:?}"
         );
     }
+    // A bridge killed before its first flush has reported no recorded
+    // tick (its once-a-second record can come before the flush: seen on a
+    // quiet machine, the instance swapped in at tick 50 and killed at 120
+    // reported none), so the gap can span its whole life: at most the
+    // ticks from the swap to the kill beyond the two seconds.
     let reported: u64 = gaps.iter().map(|(a, b)| b - a + 1).sum();
     let ticks_per_s = r["ticks"].as_f64().unwrap() / r["wall_s"].as_f64().unwrap();
+    let killed_life = 120.0 - 50.0;
     assert!(
-        reported as f64 <= missing.len() as f64 + 2.0 * ticks_per_s + 1.0,
+        reported as f64 <= missing.len() as f64 + killed_life + 2.0 * ticks_per_s + 1.0,
         "gaps {gaps:?} for {} missing ticks",
         missing.len()
     );
