@@ -4,35 +4,54 @@
 
 use lodestar_tests::lodestar;
 
-#[test]
-fn transport_benchmark_writes_its_contract_and_zero_copy_is_flat() {
-    let dir = std::env::temp_dir().join(format!("lodestar-bench-cli-{}", std::process::id()));
+/// Runs `lodestar bench NAME ARGS` into a fresh folder; the folder and the
+/// JSON it wrote (`NAME.json`).
+fn bench(name: &str, args: &[&str]) -> (std::path::PathBuf, serde_json::Value) {
+    let dir = std::env::temp_dir().join(format!("lodestar-bench-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let out = lodestar(&[
-        "bench",
-        "transport",
-        "--frames",
-        "40",
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
+    let mut all = vec!["bench", name, "--out", dir.to_str().unwrap()];
+    all.extend_from_slice(args);
+    let out = lodestar(&all);
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let text = std::fs::read_to_string(dir.join("transport.json")).unwrap();
-    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let text = std::fs::read_to_string(dir.join(format!("{name}.json"))).unwrap();
+    (dir, serde_json::from_str(&text).unwrap())
+}
+
+#[test]
+fn transport_benchmark_writes_its_contract_and_zero_copy_is_flat() {
+    let (dir, v) = bench("transport", &["--frames", "40"]);
     let cases = v["cases"].as_array().unwrap();
     let sizes: Vec<u64> = cases.iter().map(|c| c["bytes"].as_u64().unwrap()).collect();
     assert_eq!(sizes, [65536, 307200, 2097152, 8388608]);
     for c in cases {
-        for k in ["iceoryx2", "uds", "crossbeam"] {
-            for q in ["p50", "p99"] {
+        for k in [
+            "iceoryx2",
+            "uds",
+            "crossbeam",
+            "iceoryx2_event",
+            "iceoryx2_awake",
+            "uds_awake",
+            "crossbeam_awake",
+        ] {
+            for q in ["p50", "p99", "max"] {
                 let x = c[format!("{k}_{q}_us")].as_f64().unwrap();
                 assert!(x > 0.0 && x.is_finite(), "{k}_{q}_us = {x}");
             }
         }
+        for k in ["iceoryx2_over_floor_p50", "iceoryx2_event_over_floor_p50"] {
+            let x = c[k].as_f64().unwrap();
+            assert!(x > 0.0 && x.is_finite(), "{k} = {x}");
+        }
+    }
+    // The bare wake-ups between two processes, without a frame.
+    for k in ["futex", "eventfd", "datagram"] {
+        let w = &v["os_wake"][k];
+        assert_eq!(w["count"].as_u64(), Some(40), "os_wake.{k}: {w}");
+        assert!(w["p50_us"].as_f64().unwrap() > 0.0, "os_wake.{k}: {w}");
     }
     // At 8 MiB the socket copies the frame twice (measured: about 2 ms) while
     // the shared-memory hop stays at its wake-up cost (about 0.1 ms).
@@ -64,4 +83,52 @@ fn transport_benchmark_writes_its_contract_and_zero_copy_is_flat() {
         p50(big, "uds")
     );
     assert!(dir.join("transport.png").exists());
+}
+
+/// `lodestar bench deadline` on one short case: the contract's fields, the
+/// end-to-end maximum against two periods, and the highest zero-miss rate.
+#[test]
+fn deadline_study_writes_its_contract() {
+    let base = lodestar_tests::flight::scratch("deadline-bench");
+    let scenario = lodestar_tests::flight::default_scenario(&base);
+    let (dir, v) = bench(
+        "deadline",
+        &[
+            "--seconds",
+            "4",
+            "--cases",
+            "2cores-10hz",
+            "--scenario",
+            scenario.to_str().unwrap(),
+        ],
+    );
+    let cases = v["cases"].as_array().unwrap();
+    assert_eq!(cases.len(), 1, "{v}");
+    let c = &cases[0];
+    assert_eq!(c["name"], "2cores-10hz");
+    assert_eq!(c["period_us"].as_f64(), Some(100_000.0));
+    let max = c["e2e_max_us"].as_f64().unwrap();
+    assert!(max > 0.0 && max.is_finite(), "e2e_max_us = {max}");
+    assert_eq!(
+        c["e2e_max_within_two_periods"].as_bool(),
+        Some(max <= 200_000.0),
+        "{c}"
+    );
+    assert!(c["deadline_misses"].as_u64().is_some(), "{c}");
+    let rate = v["max_zero_miss_rate_hz"].as_f64().unwrap();
+    assert!(rate == 0.0 || rate == 10.0, "max_zero_miss_rate_hz {rate}");
+    assert!(v["max_zero_miss_two_period_rate_hz"].as_f64().unwrap() <= rate);
+    assert!(dir.join("deadline.png").exists());
+    // An unknown case is refused by name.
+    let bad = lodestar(&[
+        "bench",
+        "deadline",
+        "--cases",
+        "3cores-10hz",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("no case '3cores-10hz'"), "{err}");
 }

@@ -1,7 +1,8 @@
 //! The two-core deadline study: the whole pipeline in realtime, pinned to
-//! cores 0 and 1, at 10, 20 and 30 Hz; then on one core; then at 10 Hz with a
-//! CPU hog on core 1. Per case: deadline misses, dropped frames, end-to-end
-//! and per-stage percentiles, and whether the latency stayed bounded.
+//! cores 0 and 1, at 10, 20, 30, 40 and 50 Hz; then on one core; then at 10
+//! Hz with a CPU hog on core 1. Per case: deadline misses, dropped frames,
+//! end-to-end and per-stage percentiles, whether the end-to-end maximum
+//! stayed within two periods, and whether the latency stayed bounded.
 //! Writes `deadline.json`, the table and `deadline.png`.
 
 use std::path::PathBuf;
@@ -27,6 +28,14 @@ pub struct DeadlineArgs {
     /// Output folder.
     #[arg(long, default_value = "out/bench")]
     pub out: PathBuf,
+    /// The scenario to fly (its world, map, camera, ...), without `dt` or
+    /// `perturbation_sigma`, which each case sets; default: the built-in
+    /// default scenario.
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// Only the cases named (comma-separated, e.g. `2cores-30hz`); default: all.
+    #[arg(long, value_delimiter = ',')]
+    pub cases: Vec<String>,
 }
 
 /// A CPU hog pinned to core 1: spins until killed (the adversary of the study).
@@ -75,6 +84,18 @@ pub fn run(args: &DeadlineArgs) -> Result<()> {
             hog: false,
         },
         Case {
+            name: "2cores-40hz",
+            rate_hz: 40.0,
+            cores: vec![0, 1],
+            hog: false,
+        },
+        Case {
+            name: "2cores-50hz",
+            rate_hz: 50.0,
+            cores: vec![0, 1],
+            hog: false,
+        },
+        Case {
             name: "1core-10hz",
             rate_hz: 10.0,
             cores: vec![0],
@@ -87,22 +108,53 @@ pub fn run(args: &DeadlineArgs) -> Result<()> {
             hog: true,
         },
     ];
+    for wanted in &args.cases {
+        if !cases.iter().any(|c| c.name == wanted) {
+            let names: Vec<_> = cases.iter().map(|c| c.name).collect();
+            anyhow::bail!("--cases: no case '{wanted}' (cases: {})", names.join(", "));
+        }
+    }
+    let base = match &args.scenario {
+        Some(path) => std::fs::read_to_string(path)
+            .with_context(|| format!("reading the scenario {}", path.display()))?,
+        None => "name = \"default\"\n".to_string(),
+    };
     std::fs::create_dir_all(&args.out)?;
     let mut results = Vec::new();
     let mut curves = Vec::new();
-    for case in &cases {
+    for case in cases
+        .iter()
+        .filter(|c| args.cases.is_empty() || args.cases.iter().any(|w| w == c.name))
+    {
         let dir = args.out.join(format!("deadline-{}", case.name));
         std::fs::create_dir_all(&dir)?;
-        // The default scenario at this rate; the wind keeps its strength per second.
+        // The scenario at this rate (its keys first, before any table of
+        // the base); the wind keeps its strength per second.
         let dt = 1.0 / case.rate_hz;
         let scenario = dir.join("scenario.toml");
         std::fs::write(
             &scenario,
             format!(
-                "name = \"default\"\ndt = {dt}\nperturbation_sigma = {}\n",
+                "dt = {dt}\nperturbation_sigma = {}\n{base}",
                 0.1 * (dt / 0.1f64).sqrt()
             ),
         )?;
+        // A rate the pre-flight check refuses (the frame chain cannot keep
+        // up with the period) is recorded as refused, with the check's reason.
+        if let Some(why) = refused(&scenario, &dir.join("check"))? {
+            println!(
+                "{:<16} {:>5} Hz refused before take-off: {why}",
+                case.name, case.rate_hz
+            );
+            results.push(json!({
+                "name": case.name,
+                "rate_hz": case.rate_hz,
+                "cores": case.cores,
+                "hog": case.hog,
+                "refused": why,
+            }));
+            continue;
+        }
         let mut hog = if case.hog { Some(start_hog()?) } else { None };
         let cores = case
             .cores
@@ -152,7 +204,9 @@ pub fn run(args: &DeadlineArgs) -> Result<()> {
             "e2e_p50_us": f(e, "p50_us"),
             "e2e_p99_us": f(e, "p99_us"),
             "e2e_max_us": f(e, "max_us"),
+            "period_us": period_us,
             "e2e_p99_within_two_periods": f(e, "p99_us") <= 2.0 * period_us,
+            "e2e_max_within_two_periods": f(e, "max_us") <= 2.0 * period_us,
             "latency_bounded": report["latency_bounded"],
             "frames": report["frames"],
             // "0 misses" means the commands came in time; these say whether
@@ -184,19 +238,69 @@ pub fn run(args: &DeadlineArgs) -> Result<()> {
         }
         results.push(result);
     }
-    let max_rate = results
+    // The highest two-core rate below which every rate had no miss and kept
+    // its end-to-end maximum within two periods.
+    let mut two_core: Vec<&Value> = results
         .iter()
         .filter(|r| r["cores"] == json!([0, 1]) && !r["hog"].as_bool().unwrap_or(true))
-        .filter(|r| r["deadline_misses"] == 0)
-        .map(|r| r["rate_hz"].as_f64().unwrap_or(0.0))
+        .collect();
+    let rate = |r: &Value| r["rate_hz"].as_f64().unwrap_or(0.0);
+    two_core.sort_by(|a, b| rate(a).total_cmp(&rate(b)));
+    let max_rate = two_core
+        .iter()
+        .take_while(|r| r["deadline_misses"] == 0)
+        .map(|r| rate(r))
         .fold(0.0, f64::max);
-    let out = json!({"cases": results, "max_zero_miss_rate_hz": max_rate, "seconds_per_case": args.seconds});
+    let max_bounded_rate = two_core
+        .iter()
+        .take_while(|r| {
+            r["deadline_misses"] == 0 && r["e2e_max_within_two_periods"].as_bool() == Some(true)
+        })
+        .map(|r| rate(r))
+        .fold(0.0, f64::max);
+    let out = json!({"cases": results, "max_zero_miss_rate_hz": max_rate,
+        "max_zero_miss_two_period_rate_hz": max_bounded_rate, "seconds_per_case": args.seconds});
     let path = args.out.join("deadline.json");
     std::fs::write(&path, serde_json::to_string_pretty(&out)?)?;
-    println!("highest rate with zero misses on two cores: {max_rate} Hz");
+    println!("highest rate with zero misses on two cores: {max_rate} Hz (and end-to-end max within two periods: {max_bounded_rate} Hz)");
     plot(&curves, &args.out.join("deadline.png"))?;
     println!("wrote {} and deadline.png", path.display());
     Ok(())
+}
+
+/// The pre-flight check's objections to `scenario` (`lodestar run --check`,
+/// writing into `out`), or `None` when it passes.
+fn refused(scenario: &std::path::Path, out: &std::path::Path) -> Result<Option<String>> {
+    let out = Command::new(std::env::current_exe()?)
+        .args(["run", "--check", "--scenario"])
+        .arg(scenario)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .context("running the pre-flight check")?;
+    if out.status.success() {
+        return Ok(None);
+    }
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // The check prints its objections on stdout and again in the error.
+    let mut reasons: Vec<&str> = Vec::new();
+    for reason in text
+        .lines()
+        .filter_map(|l| l.trim_start().strip_prefix("- "))
+    {
+        if !reasons.contains(&reason) {
+            reasons.push(reason);
+        }
+    }
+    Ok(Some(if reasons.is_empty() {
+        text.trim().to_string()
+    } else {
+        reasons.join("; ")
+    }))
 }
 
 fn plot(curves: &[(&str, Histogram<u64>)], path: &std::path::Path) -> Result<()> {

@@ -25,7 +25,7 @@ enum BenchCommand {
     TransportPeer(transport::PeerArgs),
     /// Each stage alone, fed at the nominal rate: service-time percentiles and margins.
     Stages(stages::StagesArgs),
-    /// The whole pipeline at 10, 20, 30 Hz on two cores, on one core, and beside a CPU hog.
+    /// The whole pipeline at 10 to 50 Hz on two cores, on one core, and beside a CPU hog.
     Deadline(deadline::DeadlineArgs),
     /// The on-board camera's render time per frame along the scenario's route.
     Render(render::RenderArgs),

@@ -1,15 +1,23 @@
 //! One frame hop: the same bytes from one process (or thread) to another,
 //! through iceoryx2 zero-copy shared memory, a Unix domain socket and an
-//! in-process crossbeam channel, for 64 KiB to 8 MiB, in the same run.
+//! in-process crossbeam channel, for 64 KiB to 8 MiB, in the same run; and
+//! the bare wake-ups the OS offers between two processes (a futex in shared
+//! memory, an eventfd, a Unix datagram), which carry no frame.
 //!
-//! Every receiver sleeps until its input arrives (WaitSet, blocking read,
-//! blocking recv), as the stages do; the sender waits 5 ms between frames so
-//! the receiver is asleep each time. The hop is measured from the sender's
-//! timestamp, taken right before the send, to the receiver holding the whole
-//! frame, on CLOCK_MONOTONIC; sender on core 0, receiver on core 1.
+//! Every receiver sleeps until its input arrives, as the stages do: iceoryx2
+//! on the run's wake board (a futex, what the stages sleep on) and, as
+//! `iceoryx2_event`, on iceoryx2's own event in a WaitSet (a Unix datagram
+//! and epoll); the socket in a blocking read; crossbeam in a blocking recv,
+//! whose futex wake-up between two threads of one process is the floor. The
+//! sender waits 5 ms between frames so the receiver is asleep each time. The
+//! hop is measured from the sender's timestamp, taken right before the send,
+//! to the receiver holding the whole frame, on CLOCK_MONOTONIC; sender on
+//! core 0, receiver on core 1. The transports take turns frame size by frame
+//! size, so a slow minute of the VM falls on all of them.
 
 use std::io::{BufRead, BufReader, Read, Write};
-use std::os::unix::net::{UnixListener, UnixStream};
+use std::os::unix::io::{AsRawFd, FromRawFd, OwnedFd};
+use std::os::unix::net::{UnixDatagram, UnixListener, UnixStream};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -22,6 +30,7 @@ use lodestar_messages::{FrameHeader, Stamp};
 use lodestar_plots::{write_png, Panel, Series, Style};
 use lodestar_stage::bus::Svc;
 use lodestar_stage::metrics::Metrics;
+use lodestar_stage::wake::WakeBoard;
 use lodestar_stage::{now_ns, Bus, Topic};
 use serde_json::{json, Value};
 
@@ -34,7 +43,7 @@ pub const SIZES: [usize; 4] = [64 * 1024, 640 * 480, 2 * 1024 * 1024, 8 * 1024 *
 #[derive(Args, Clone, Debug)]
 pub struct TransportArgs {
     /// Frames per size and transport.
-    #[arg(long, default_value_t = 400)]
+    #[arg(long, default_value_t = 1000)]
     pub frames: usize,
     /// Output folder.
     #[arg(long, default_value = "out/bench")]
@@ -44,7 +53,7 @@ pub struct TransportArgs {
 /// `lodestar bench transport-peer`
 #[derive(Args, Clone, Debug)]
 pub struct PeerArgs {
-    /// iceoryx2 or uds.
+    /// iceoryx2, iceoryx2-event, uds, futex, eventfd or datagram.
     #[arg(long)]
     pub transport: String,
     /// Frame size.
@@ -53,7 +62,8 @@ pub struct PeerArgs {
     /// Frames to receive.
     #[arg(long)]
     pub frames: usize,
-    /// iceoryx2 run name, or the socket path.
+    /// iceoryx2 run name, the socket path, or for the bare wake-ups the
+    /// stamp file (and, after a comma, the inherited descriptor).
     #[arg(long)]
     pub name: String,
     /// Spin instead of sleeping: the transfer cost without the wake-up.
@@ -79,9 +89,11 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
     pin_thread(1);
     let mut h = histogram();
     match args.transport.as_str() {
-        "iceoryx2" => {
+        "iceoryx2" | "iceoryx2-event" => {
             let bus = Bus::new(&args.name, "bench-peer", std::process::id())?;
             let frames = bus.frame_input()?;
+            let wake = bus.wake_board().claim()?;
+            wake.listen(Topic::Frames.wake_bit());
             let listener = bus.listener(&Topic::Frames)?;
             let waitset = WaitSetBuilder::new()
                 .create::<Svc>()
@@ -89,15 +101,17 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
             let _guard = waitset
                 .attach_notification(&listener)
                 .map_err(|e| anyhow!("attach: {e:?}"))?;
+            let event = args.transport == "iceoryx2-event";
             let mut metrics = Metrics::new("bench-peer", 0, 1);
             println!("ready");
             std::io::stdout().flush()?;
             let mut seen = 0;
             let mut last = now_ns();
+            let mut since = wake.sequence();
             while seen < args.frames + WARMUP {
                 if args.awake {
                     std::hint::spin_loop();
-                } else {
+                } else if event {
                     waitset
                         .wait_and_process_once_with_timeout(
                             |_| CallbackProgression::Continue,
@@ -105,6 +119,9 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
                         )
                         .map_err(|e| anyhow!("WaitSet: {e:?}"))?;
                     let _ = listener.try_wait(|_| {});
+                } else {
+                    wake.sleep(since, Duration::from_secs(10));
+                    since = wake.sequence();
                 }
                 if let Some(f) = frames.latest(&mut metrics) {
                     let hop = now_ns().saturating_sub(f.user_header().stamp.publish_ns);
@@ -122,6 +139,66 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
                     }
                 } else if now_ns() - last > 10_000_000_000 {
                     bail!("no frame for 10 s");
+                }
+            }
+        }
+        "futex" | "eventfd" | "datagram" => {
+            let (stamp_path, fd) = match args.name.split_once(',') {
+                Some((p, fd)) => (p, Some(fd.parse::<i32>().context("descriptor")?)),
+                None => (args.name.as_str(), None),
+            };
+            let stamp = SharedStamp::open(stamp_path)?;
+            // SAFETY: the descriptor was inherited from the sender for this peer alone.
+            let fd = fd.map(|fd| unsafe { OwnedFd::from_raw_fd(fd) });
+            let (board, wake) = if args.transport == "futex" {
+                let board = WakeBoard::open(stamp_path.rsplit('/').next().unwrap_or("bench"))?;
+                let wake = board.claim()?;
+                wake.listen(1);
+                (Some(board), Some(wake))
+            } else {
+                (None, None)
+            };
+            drop(board);
+            let datagram = match (&fd, args.transport.as_str()) {
+                (Some(fd), "datagram") => Some(UnixDatagram::from(fd.try_clone()?)),
+                _ => None,
+            };
+            println!("ready");
+            std::io::stdout().flush()?;
+            let mut since = wake.as_ref().map_or(0, |w| w.sequence());
+            for i in 0..args.frames + WARMUP {
+                match (&wake, &datagram, &fd) {
+                    (Some(w), _, _) => {
+                        let start = now_ns();
+                        while w.sequence() == since {
+                            if now_ns() - start > 10_000_000_000 {
+                                bail!("no wake-up for 10 s");
+                            }
+                            w.sleep(since, Duration::from_secs(10));
+                        }
+                        since = w.sequence();
+                    }
+                    (None, Some(d), _) => {
+                        readable_within_10_s(d.as_raw_fd())?;
+                        let mut b = [0u8; 8];
+                        d.recv(&mut b)?;
+                    }
+                    (None, None, Some(fd)) => {
+                        readable_within_10_s(fd.as_raw_fd())?;
+                        let mut b = 0u64;
+                        // SAFETY: an 8-byte read of an eventfd into a u64.
+                        let n = unsafe {
+                            libc::read(fd.as_raw_fd(), (&mut b as *mut u64).cast(), 8)
+                        };
+                        if n != 8 {
+                            bail!("eventfd read: {}", std::io::Error::last_os_error());
+                        }
+                    }
+                    _ => bail!("no wake-up to sleep on"),
+                }
+                let hop = now_ns().saturating_sub(stamp.get());
+                if i >= WARMUP {
+                    h.record(hop.max(1))?;
                 }
             }
         }
@@ -151,10 +228,31 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
                 }
             }
         }
-        other => bail!("transport '{other}': expected iceoryx2 or uds"),
+        other => bail!(
+            "transport '{other}': expected iceoryx2, iceoryx2-event, uds, futex, eventfd or datagram"
+        ),
     }
     println!("{}", summary(&h));
     Ok(())
+}
+
+/// Blocks until `fd` is readable: an error after 10 s, so that a peer whose
+/// sender failed does not wait for ever.
+fn readable_within_10_s(fd: i32) -> Result<()> {
+    let mut p = libc::pollfd {
+        fd,
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    loop {
+        // SAFETY: one valid pollfd.
+        match unsafe { libc::poll(&mut p, 1, 10_000) } {
+            1 => return Ok(()),
+            0 => bail!("nothing to read for 10 s"),
+            _ if std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted => {}
+            _ => bail!("poll: {}", std::io::Error::last_os_error()),
+        }
+    }
 }
 
 fn start_peer(
@@ -205,11 +303,11 @@ fn finish_peer(child: std::process::Child) -> Result<Value> {
     serde_json::from_str(&last).with_context(|| format!("peer output '{last}'"))
 }
 
-fn iceoryx2_case(bytes: usize, frames: usize, awake: bool) -> Result<Value> {
-    let name = format!("bench{}-{bytes}", std::process::id());
+fn iceoryx2_case(transport: &str, bytes: usize, frames: usize, awake: bool) -> Result<Value> {
+    let name = format!("bench{}-{bytes}-{transport}", std::process::id());
     let bus = Bus::new(&name, "bench-sender", 0)?;
     let out = bus.frame_output(bytes)?;
-    let mut child = start_peer("iceoryx2", bytes, frames, &name, awake)?;
+    let mut child = start_peer(transport, bytes, frames, &name, awake)?;
     out.refresh();
     std::thread::sleep(Duration::from_millis(50));
     // Until the peer has its count: a frame sent before its subscriber was
@@ -228,7 +326,144 @@ fn iceoryx2_case(bytes: usize, frames: usize, awake: bool) -> Result<Value> {
         out.send(sample)?;
         std::thread::sleep(GAP);
     }
-    finish_peer(child)
+    let result = finish_peer(child);
+    drop(out);
+    drop(bus);
+    WakeBoard::remove(&name);
+    result
+}
+
+/// A timestamp in a shared file page: how the bare wake-ups carry the send time.
+struct SharedStamp {
+    map: *mut u64,
+}
+
+impl SharedStamp {
+    fn open(path: &str) -> Result<Self> {
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(path)
+            .with_context(|| format!("stamp file {path}"))?;
+        file.set_len(4096)?;
+        // SAFETY: a shared mapping of a 4096-byte file.
+        let map = unsafe {
+            libc::mmap(
+                std::ptr::null_mut(),
+                4096,
+                libc::PROT_READ | libc::PROT_WRITE,
+                libc::MAP_SHARED,
+                file.as_raw_fd(),
+                0,
+            )
+        };
+        if map == libc::MAP_FAILED {
+            bail!("cannot map {path}: {}", std::io::Error::last_os_error());
+        }
+        Ok(Self { map: map.cast() })
+    }
+
+    fn set(&self, ns: u64) {
+        // SAFETY: the page is mapped; the atomic view keeps the store whole.
+        unsafe {
+            (*(self.map as *const std::sync::atomic::AtomicU64))
+                .store(ns, std::sync::atomic::Ordering::SeqCst)
+        }
+    }
+
+    fn get(&self) -> u64 {
+        // SAFETY: as in `set`.
+        unsafe {
+            (*(self.map as *const std::sync::atomic::AtomicU64))
+                .load(std::sync::atomic::Ordering::SeqCst)
+        }
+    }
+}
+
+impl Drop for SharedStamp {
+    fn drop(&mut self) {
+        // SAFETY: unmaps what `open` mapped.
+        unsafe { libc::munmap(self.map.cast(), 4096) };
+    }
+}
+
+/// A bare wake-up between two processes, without a frame: `futex` (a slot
+/// of a wake board, as the stages use), `eventfd` or `datagram` (a Unix
+/// datagram socket pair, iceoryx2's event underneath).
+fn os_wake_case(transport: &str, frames: usize) -> Result<Value> {
+    let name = format!("lodestar-bench-wake-{}-{transport}", std::process::id());
+    let stamp_path = format!("/dev/shm/{name}");
+    let stamp = SharedStamp::open(&stamp_path)?;
+    let mut keep: Vec<OwnedFd> = Vec::new();
+    let (peer_name, ring): (String, Box<dyn Fn() -> Result<()>>) = match transport {
+        "futex" => {
+            WakeBoard::remove(&name);
+            let board = WakeBoard::open(&name)?;
+            (
+                stamp_path.clone(),
+                Box::new(move || {
+                    board.ring(1);
+                    Ok(())
+                }),
+            )
+        }
+        "eventfd" => {
+            // SAFETY: a new eventfd, inherited by the peer (no CLOEXEC).
+            let fd = unsafe { libc::eventfd(0, 0) };
+            if fd < 0 {
+                bail!("eventfd: {}", std::io::Error::last_os_error());
+            }
+            // SAFETY: just created, owned here.
+            let fd = unsafe { OwnedFd::from_raw_fd(fd) };
+            let raw = fd.as_raw_fd();
+            keep.push(fd);
+            (
+                format!("{stamp_path},{raw}"),
+                Box::new(move || {
+                    let one = 1u64;
+                    // SAFETY: an 8-byte write to an eventfd.
+                    if unsafe { libc::write(raw, (&one as *const u64).cast(), 8) } != 8 {
+                        bail!("eventfd write: {}", std::io::Error::last_os_error());
+                    }
+                    Ok(())
+                }),
+            )
+        }
+        "datagram" => {
+            let (mine, theirs) = UnixDatagram::pair()?;
+            let theirs = OwnedFd::from(theirs);
+            // The peer inherits its end: clear close-on-exec.
+            // SAFETY: fcntl on a descriptor owned here.
+            unsafe { libc::fcntl(theirs.as_raw_fd(), libc::F_SETFD, 0) };
+            let raw = theirs.as_raw_fd();
+            keep.push(theirs);
+            (
+                format!("{stamp_path},{raw}"),
+                Box::new(move || {
+                    mine.send(&[1u8; 8])?;
+                    Ok(())
+                }),
+            )
+        }
+        other => bail!("no bare wake-up '{other}'"),
+    };
+    let mut child = start_peer(transport, 8, frames, &peer_name, false)?;
+    std::thread::sleep(Duration::from_millis(50));
+    for _ in 0..frames + WARMUP {
+        if child.try_wait()?.is_some() {
+            break;
+        }
+        stamp.set(now_ns());
+        ring()?;
+        std::thread::sleep(GAP);
+    }
+    let result = finish_peer(child);
+    drop(keep);
+    let _ = std::fs::remove_file(&stamp_path);
+    WakeBoard::remove(&name);
+    result
 }
 
 fn uds_case(bytes: usize, frames: usize, awake: bool) -> Result<Value> {
@@ -293,12 +528,18 @@ fn crossbeam_case(bytes: usize, frames: usize, awake: bool) -> Result<Value> {
     receiver.join().map_err(|_| anyhow!("receiver panicked"))
 }
 
-/// One transport at one size, asleep and awake.
-fn measure(bytes: usize, frames: usize, awake: bool) -> Result<[Value; 3]> {
+/// One transport at one size, asleep and awake: iceoryx2 on the wake board,
+/// the socket, crossbeam and (asleep only) iceoryx2 on its own event.
+fn measure(bytes: usize, frames: usize, awake: bool) -> Result<[Value; 4]> {
     Ok([
-        iceoryx2_case(bytes, frames, awake)?,
+        iceoryx2_case("iceoryx2", bytes, frames, awake)?,
         uds_case(bytes, frames, awake)?,
         crossbeam_case(bytes, frames, awake)?,
+        if awake {
+            Value::Null
+        } else {
+            iceoryx2_case("iceoryx2-event", bytes, frames, awake)?
+        },
     ])
 }
 
@@ -311,6 +552,17 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     pin_thread(0);
     let mut cases = Vec::new();
     let f = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+    println!("bare wake-ups between two processes (no frame), receiver asleep:");
+    let mut os_wake = serde_json::Map::new();
+    for transport in ["futex", "eventfd", "datagram"] {
+        let v = os_wake_case(transport, args.frames)?;
+        println!(
+            "{transport:>9} | p50 {:>7.1} us  p99 {:>7.1} us",
+            f(&v, "p50_us"),
+            f(&v, "p99_us")
+        );
+        os_wake.insert(transport.into(), v);
+    }
     for awake in [false, true] {
         println!(
             "receiver {}:",
@@ -321,36 +573,47 @@ pub fn run(args: &TransportArgs) -> Result<()> {
             }
         );
         println!(
-            "{:>9} | {:>10} {:>10} | {:>10} {:>10} | {:>10} {:>10} | {:>9}",
+            "{:>9} | {:>10} {:>10} | {:>10} {:>10} | {:>10} {:>10} | {:>10} {:>10} | {:>9} {:>10}",
             "bytes",
             "iox2 p50",
             "iox2 p99",
+            "event p50",
+            "event p99",
             "uds p50",
             "uds p99",
             "xbeam p50",
             "xbeam p99",
-            "uds/iox2"
+            "uds/iox2",
+            "iox2/floor"
         );
         for (i, &bytes) in SIZES.iter().enumerate() {
-            let [iox, uds, xb] = measure(bytes, args.frames, awake)?;
+            let [iox, uds, xb, event] = measure(bytes, args.frames, awake)?;
             let ratio = f(&uds, "p50_us") / f(&iox, "p50_us");
+            let over_floor = f(&iox, "p50_us") / f(&xb, "p50_us");
             println!(
-                "{:>9} | {:>10.1} {:>10.1} | {:>10.1} {:>10.1} | {:>10.1} {:>10.1} | {:>8.1}x",
+                "{:>9} | {:>10.1} {:>10.1} | {:>10.1} {:>10.1} | {:>10.1} {:>10.1} | {:>10.1} {:>10.1} | {:>8.1}x {:>9.2}x",
                 bytes,
                 f(&iox, "p50_us"),
                 f(&iox, "p99_us"),
+                f(&event, "p50_us"),
+                f(&event, "p99_us"),
                 f(&uds, "p50_us"),
                 f(&uds, "p99_us"),
                 f(&xb, "p50_us"),
                 f(&xb, "p99_us"),
-                ratio
+                ratio,
+                over_floor
             );
             let suffix = if awake { "_awake" } else { "" };
             if !awake {
                 cases.push(json!({"bytes": bytes, "frames": args.frames}));
             }
             let c = cases[i].as_object_mut().expect("object");
-            for (name, v) in [("iceoryx2", &iox), ("uds", &uds), ("crossbeam", &xb)] {
+            let mut named = vec![("iceoryx2", &iox), ("uds", &uds), ("crossbeam", &xb)];
+            if !awake {
+                named.push(("iceoryx2_event", &event));
+            }
+            for (name, v) in named {
                 for q in ["p50", "p99", "max"] {
                     c.insert(
                         format!("{name}{suffix}_{q}_us"),
@@ -363,10 +626,18 @@ pub fn run(args: &TransportArgs) -> Result<()> {
                 format!("uds_over_iceoryx2{suffix}_p99"),
                 json!(f(&uds, "p99_us") / f(&iox, "p99_us")),
             );
+            if !awake {
+                c.insert("iceoryx2_over_floor_p50".into(), json!(over_floor));
+                c.insert(
+                    "iceoryx2_event_over_floor_p50".into(),
+                    json!(f(&event, "p50_us") / f(&xb, "p50_us")),
+                );
+            }
         }
     }
     std::fs::create_dir_all(&args.out)?;
-    let report = json!({"cases": cases, "method": "one-way hop, sender core 0, receiver core 1, 5 ms between frames, CLOCK_MONOTONIC; plain fields: receiver asleep until the frame arrives (WaitSet, blocking read, blocking recv); *_awake_*: receiver spinning"});
+    let report = json!({"cases": cases, "os_wake": os_wake,
+        "method": "one-way hop, sender core 0, receiver core 1, 5 ms between frames, CLOCK_MONOTONIC; plain fields: receiver asleep until the frame arrives (iceoryx2: the run's wake board, a futex in shared memory, as the stages sleep; iceoryx2_event: iceoryx2's event in a WaitSet; uds: blocking read; crossbeam: blocking recv between two threads, the floor); *_over_floor_p50: p50 over crossbeam's; *_awake_*: receiver spinning; os_wake: bare wake-ups between two processes without a frame"});
     let path = args.out.join("transport.json");
     std::fs::write(&path, serde_json::to_string_pretty(&report)?)?;
     let series = |key: &str, label: &str, color| Series {
@@ -404,7 +675,16 @@ pub fn run(args: &TransportArgs) -> Result<()> {
                 "crossbeam (in-process)",
                 (40, 150, 60),
             ),
-        ],
+        ]
+        .into_iter()
+        .chain(mode.is_empty().then(|| {
+            series(
+                &format!("iceoryx2_event_{q}_us"),
+                "iceoryx2 on its own event",
+                (140, 140, 140),
+            )
+        }))
+        .collect(),
         bands: Vec::new(),
     };
     write_png(

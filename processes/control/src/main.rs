@@ -93,6 +93,8 @@ impl Stage for Control {
     }
 }
 
+lodestar_stage::count_allocations!();
+
 fn main() {
     main_of("control", Control::new);
 }

@@ -288,6 +288,8 @@ impl Stage for Features {
     }
 }
 
+lodestar_stage::count_allocations!();
+
 fn main() {
     main_of("features", Features::new);
 }

@@ -280,6 +280,8 @@ fn keep_recent<T>(recent: &mut VecDeque<T>, item: T) {
     }
 }
 
+lodestar_stage::count_allocations!();
+
 fn main() {
     main_of("foxglove", |h| {
         let standby = h.standby();

@@ -178,6 +178,8 @@ impl Stage for Bridge {
     }
 }
 
+lodestar_stage::count_allocations!();
+
 fn main() {
     main_of("mavlink", Bridge::new);
 }

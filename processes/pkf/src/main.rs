@@ -365,6 +365,8 @@ impl Stage for PkfStage {
     }
 }
 
+lodestar_stage::count_allocations!();
+
 fn main() {
     main_of("pkf", PkfStage::new);
 }

@@ -192,6 +192,8 @@ impl Stage for Ransac {
     }
 }
 
+lodestar_stage::count_allocations!();
+
 fn main() {
     main_of("ransac", Ransac::new);
 }

@@ -353,7 +353,9 @@ impl Source {
     }
 
     fn read_commands(&mut self, ctx: &mut Context) {
-        for c in self.commands.drain(ctx.metrics) {
+        // One sample at a time, not `drain`'s Vec: the loop allocates nothing.
+        while let Some(sample) = self.commands.next_valid(ctx.metrics) {
+            let c = *sample.payload();
             if c.stamp.tick == self.tick {
                 self.answer = Some(Vector3::from(c.accel));
             }
@@ -505,6 +507,8 @@ fn replayed_state(r: &Replay, tick: u64, dt: f64) -> Vector6<f64> {
         .and_then(|t| t.at(tick as f64 * dt))
         .map_or_else(Vector6::zeros, Vector6::from)
 }
+
+lodestar_stage::count_allocations!();
 
 fn main() {
     main_of("source", Source::new);

@@ -1,10 +1,12 @@
 //! The services of one pipeline run and the ports on them.
 //!
-//! Every topic is an iceoryx2 publish-subscribe service `lodestar/RUN/TOPIC`
-//! with a sibling event service `lodestar/RUN/TOPIC.event`: a publisher
-//! notifies after each send, and a subscriber's process sleeps on the event's
-//! listener in a WaitSet. Every process opens a topic with the same quality of
-//! service ([`Topic::qos`]), so whichever starts first creates it.
+//! Every topic is an iceoryx2 publish-subscribe service `lodestar/RUN/TOPIC`.
+//! After each send a publisher rings the topic on the run's wake board
+//! ([`crate::wake`]), where the stage processes sleep, and notifies the
+//! sibling iceoryx2 event service `lodestar/RUN/TOPIC.event`, whose
+//! listeners the launcher's WaitSet sleeps on. Every process opens a topic
+//! with the same quality of service ([`Topic::qos`]), so whichever starts
+//! first creates it.
 
 use std::fmt::Debug;
 
@@ -19,8 +21,12 @@ use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut::SampleMut;
 use lodestar_messages::{FrameHeader, Message};
 
+use std::sync::Arc;
+
+use crate::allocations::in_iceoryx2;
 use crate::clock::now_ns;
 use crate::metrics::Metrics;
+use crate::wake::WakeBoard;
 use crate::window::TickWindow;
 
 /// The service type: inter-process, shared memory.
@@ -89,6 +95,43 @@ impl Topic {
         }
     }
 
+    /// The topic's bit on the wake board. The pipeline's own topics and the
+    /// request and hand-over topics of its stages and bridges have bits of
+    /// their own; other stage names share the upper bits by a hash (a shared
+    /// bit only costs a spurious wake-up).
+    pub fn wake_bit(&self) -> u64 {
+        const PROCESSES: [&str; 7] = [
+            "source", "features", "ransac", "pkf", "control", "mavlink", "foxglove",
+        ];
+        let per_stage = |stage: &str, odd: u32| {
+            let index = PROCESSES.iter().position(|p| *p == stage).map_or_else(
+                || {
+                    let hash = stage.bytes().fold(0x811c_9dc5u32, |h, b| {
+                        (h ^ b as u32).wrapping_mul(0x0100_0193)
+                    });
+                    7 + hash % 20
+                },
+                |i| i as u32,
+            );
+            10 + 2 * index + odd
+        };
+        let bit = match self {
+            Topic::Frames => 0,
+            Topic::Ticks => 1,
+            Topic::Matches => 2,
+            Topic::Fixes => 3,
+            Topic::Estimates => 4,
+            Topic::Commands => 5,
+            Topic::Truth => 6,
+            Topic::Stats => 7,
+            Topic::Launcher => 8,
+            Topic::LauncherReply => 9,
+            Topic::Requests(stage) => per_stage(stage, 0),
+            Topic::Handover(stage) => per_stage(stage, 1),
+        };
+        1 << bit
+    }
+
     /// Publishers the topic allows.
     pub fn max_publishers(&self) -> usize {
         match self {
@@ -116,6 +159,7 @@ pub struct Bus {
     node: Node<Svc>,
     run: String,
     instance: u32,
+    wake: Arc<WakeBoard>,
 }
 
 impl Bus {
@@ -134,7 +178,13 @@ impl Bus {
             node,
             run: run.to_string(),
             instance,
+            wake: WakeBoard::open(run)?,
         })
+    }
+
+    /// The run's wake board.
+    pub fn wake_board(&self) -> &Arc<WakeBoard> {
+        &self.wake
     }
 
     /// The node.
@@ -234,6 +284,7 @@ impl Bus {
             .map_err(|e| anyhow!("cannot publish on {}: {e:?}", topic.path()))?;
         Ok(Output {
             notifier: self.notifier(&topic)?,
+            wake: Arc::clone(&self.wake),
             subscribers: SubscriberCount::new(move || {
                 service.dynamic_config().number_of_subscribers()
             }),
@@ -287,6 +338,7 @@ impl Bus {
                 service.dynamic_config().number_of_subscribers()
             }),
             notifier: self.notifier(&Topic::Frames)?,
+            wake: Arc::clone(&self.wake),
             instance: self.instance,
         })
     }
@@ -336,6 +388,7 @@ impl SubscriberCount {
 pub struct Output<T: Message> {
     publisher: Publisher<Svc, T, ()>,
     notifier: Notifier<Svc>,
+    wake: Arc<WakeBoard>,
     subscribers: SubscriberCount,
     instance: u32,
     topic: Topic,
@@ -345,9 +398,7 @@ impl<T: Message> Output<T> {
     /// Stamps `value` with this instance and the publish time, sends it and
     /// wakes the subscribers.
     pub fn send(&self, mut value: T) -> Result<()> {
-        let sample = self
-            .publisher
-            .loan_uninit()
+        let sample = in_iceoryx2(|| self.publisher.loan_uninit())
             .map_err(|e| anyhow!("cannot loan a sample on {}: {e:?}", self.topic.path()))?;
         let stamp = value.stamp_mut();
         stamp.instance = self.instance;
@@ -363,9 +414,7 @@ impl<T: Message> Output<T> {
     /// Sends `value` exactly as given (no stamping): for tests that inject
     /// malformed messages.
     pub fn send_raw(&self, value: T) -> Result<()> {
-        let sample = self
-            .publisher
-            .loan_uninit()
+        let sample = in_iceoryx2(|| self.publisher.loan_uninit())
             .map_err(|e| anyhow!("cannot loan a sample on {}: {e:?}", self.topic.path()))?;
         sample
             .write_payload(value)
@@ -376,7 +425,9 @@ impl<T: Message> Output<T> {
     }
 
     fn notify(&self) {
-        // A missing listener is not an error: nobody may be subscribed yet.
+        // The stages first, then the launcher's WaitSet. A missing listener
+        // is not an error: nobody may be subscribed yet.
+        self.wake.ring(self.topic.wake_bit());
         let _ = self.notifier.notify();
     }
 
@@ -386,7 +437,7 @@ impl<T: Message> Output<T> {
     pub fn refresh(&self) {
         let _ = self.publisher.update_connections();
         if self.subscribers.grew() {
-            let _ = self.notifier.notify();
+            self.notify();
         }
     }
 }
@@ -493,6 +544,7 @@ impl<T: Message> Input<T> {
 pub struct FrameOutput {
     publisher: Publisher<Svc, [u8], FrameHeader>,
     notifier: Notifier<Svc>,
+    wake: Arc<WakeBoard>,
     subscribers: SubscriberCount,
     instance: u32,
 }
@@ -503,9 +555,7 @@ pub type FrameSample = SampleMut<Svc, [u8], FrameHeader>;
 impl FrameOutput {
     /// Loans a zeroed frame of `pixels` bytes in shared memory.
     pub fn loan(&self, pixels: usize) -> Result<FrameSample> {
-        let mut sample = self
-            .publisher
-            .loan_slice_uninit(pixels)
+        let mut sample = in_iceoryx2(|| self.publisher.loan_slice_uninit(pixels))
             .map_err(|e| anyhow!("cannot loan a frame of {pixels} bytes: {e:?}"))?;
         let payload = sample.payload_mut();
         // SAFETY: a memset of the whole loaned slice (`payload.len()` bytes),
@@ -524,15 +574,20 @@ impl FrameOutput {
         sample
             .send()
             .map_err(|e| anyhow!("cannot send a frame: {e:?}"))?;
-        let _ = self.notifier.notify();
+        self.notify();
         Ok(())
+    }
+
+    fn notify(&self) {
+        self.wake.ring(Topic::Frames.wake_bit());
+        let _ = self.notifier.notify();
     }
 
     /// See [`Output::refresh`].
     pub fn refresh(&self) {
         let _ = self.publisher.update_connections();
         if self.subscribers.grew() {
-            let _ = self.notifier.notify();
+            self.notify();
         }
     }
 }

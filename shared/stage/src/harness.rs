@@ -1,7 +1,8 @@
 //! The event loop every stage runs, with hand-over and shutdown.
 //!
-//! A stage process sleeps in a WaitSet on the listeners of its inputs, its
-//! request topic and its hand-over topic, and wakes for the earliest of: an
+//! A stage process sleeps on its slot of the run's wake board
+//! ([`crate::wake`]), rung by its inputs, its request topic and its hand-over
+//! topic, and wakes for the earliest of: an
 //! input, the stage's own timeout (the source's next tick), or housekeeping
 //! (every 100 ms: deliver history to late subscribers; every second: publish
 //! stats and write the histogram file). SIGINT and SIGTERM end the loop
@@ -19,19 +20,18 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::{anyhow, bail, Result};
+use anyhow::{bail, Result};
 use clap::Args;
-use iceoryx2::port::listener::Listener;
-use iceoryx2::prelude::*;
-use iceoryx2::waitset::{WaitSetGuard, WaitSetRunResult};
 use iceoryx2_bb_posix::signal::SignalHandler;
 use lodestar_messages::{Handover, Role, StageRequest, StageStats, Stamp, HANDOVER_STATE_LEN};
 
-use crate::bus::{Bus, Input, Output, Svc, Topic};
+use crate::allocations::{self, StepAllocations};
+use crate::bus::{Bus, Input, Output, Topic};
 use crate::clock::now_ns;
 use crate::config::PipelineConfig;
 use crate::metrics::{Metrics, RecordWriter};
 use crate::scheduling::{self, Scheduling, HELPER_NICE};
+use crate::wake::WakeSlot;
 
 /// Housekeeping period: history for late subscribers, request checks.
 const HOUSEKEEPING_NS: u64 = 100_000_000;
@@ -102,7 +102,10 @@ pub struct Harness {
     bus: Bus,
     config: PipelineConfig,
     metrics: Metrics,
-    listeners: Vec<Listener<Svc>>,
+    /// Where the process sleeps.
+    wake: WakeSlot,
+    /// The topics of the stage's inputs, which wake it while it is active.
+    input_topics: u64,
     requests: Input<StageRequest>,
     handovers: Input<Handover>,
     handover_out: Output<Handover>,
@@ -130,8 +133,13 @@ fn scheduling_of(name: &str, config: &PipelineConfig) -> Option<Scheduling> {
     })
 }
 
-/// A stage's figures with the scheduling class it ran under added.
-fn with_scheduling(extra: serde_json::Value, scheduling: &str) -> serde_json::Value {
+/// A stage's figures with the scheduling class it ran under and its loop's
+/// allocations added.
+fn with_harness(
+    extra: serde_json::Value,
+    scheduling: &str,
+    steps: &StepAllocations,
+) -> serde_json::Value {
     let mut extra = match extra {
         serde_json::Value::Object(m) => m,
         serde_json::Value::Null => serde_json::Map::new(),
@@ -142,11 +150,12 @@ fn with_scheduling(extra: serde_json::Value, scheduling: &str) -> serde_json::Va
         }
     };
     extra.insert("scheduling".into(), scheduling.into());
+    extra.insert(
+        "allocations".into(),
+        serde_json::to_value(steps).unwrap_or_default(),
+    );
     serde_json::Value::Object(extra)
 }
-
-/// The first listeners of a harness: its request and hand-over topics.
-const CONTROL_LISTENERS: usize = 2;
 
 /// Encodes "no tick yet" in a stamp.
 const NO_TICK: u64 = u64::MAX;
@@ -162,11 +171,12 @@ impl Harness {
         };
         let bus = Bus::new(&config.run, name, args.instance)?;
         let metrics = Metrics::new(name, args.instance, config.tick_ns());
-        let mut listeners = Vec::new();
+        // Installs iceoryx2's SIGINT and SIGTERM record before the first wait.
+        let _ = SignalHandler::termination_requested();
         let requests_topic = Topic::Requests(name.to_string());
         let handover_topic = Topic::Handover(name.to_string());
-        listeners.push(bus.listener(&requests_topic)?);
-        listeners.push(bus.listener(&handover_topic)?);
+        let wake = bus.wake_board().claim()?;
+        wake.listen(requests_topic.wake_bit() | handover_topic.wake_bit());
         let requests = bus.input(requests_topic, 16)?;
         let handovers = bus.input(handover_topic.clone(), 16)?;
         let handover_out = bus.output(handover_topic)?;
@@ -176,7 +186,8 @@ impl Harness {
             bus,
             config,
             metrics,
-            listeners,
+            wake,
+            input_topics: 0,
             requests,
             handovers,
             handover_out,
@@ -203,7 +214,7 @@ impl Harness {
 
     /// Wakes the loop whenever `topic` gets a sample.
     pub fn wake_on(&mut self, topic: &Topic) -> Result<()> {
-        self.listeners.push(self.bus.listener(topic)?);
+        self.input_topics |= topic.wake_bit();
         Ok(())
     }
 
@@ -214,7 +225,8 @@ impl Harness {
             bus,
             config,
             mut metrics,
-            listeners,
+            wake,
+            input_topics,
             requests,
             handovers,
             handover_out,
@@ -223,16 +235,11 @@ impl Harness {
             scheduling,
         } = self;
         let me = bus.instance();
-        let waitset = WaitSetBuilder::new()
-            .create::<Svc>()
-            .map_err(|e| anyhow!("cannot create the WaitSet: {e:?}"))?;
         // In standby only the request and hand-over topics wake the process
-        // (a warm spare sleeps through the flight); its inputs are attached
+        // (a warm spare sleeps through the flight); its inputs wake it from
         // when it takes over.
-        let (control, inputs) = listeners.split_at(CONTROL_LISTENERS);
-        let mut guards = attach(&waitset, control)?;
         if !standby {
-            guards.extend(attach(&waitset, inputs)?);
+            wake.listen(input_topics);
         }
         let mut ever_active = !standby;
         let dir = config.stages_dir();
@@ -241,6 +248,10 @@ impl Harness {
         let mut report_at = now_ns();
         let mut role = if standby { Role::Standby } else { Role::Active };
         let mut first = true;
+        // Read before the inputs are looked at: a ring after it ends the next sleep at once.
+        let mut since = wake.sequence();
+        let mut step_allocations = StepAllocations::default();
+        step_allocations.probe();
         let outcome: Result<()> = loop {
             let now = now_ns();
             let mut wait_ns = housekeeping_at.saturating_sub(now);
@@ -250,24 +261,11 @@ impl Harness {
                 }
             }
             if !first {
-                let run = waitset
-                    .wait_and_process_once_with_timeout(
-                        |_| CallbackProgression::Continue,
-                        Duration::from_nanos(wait_ns),
-                    )
-                    .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
-                for l in &listeners {
-                    let _ = l.try_wait(|_| {});
-                }
-                // The WaitSet reports any signal that interrupted its wait
-                // (SIGCONT after a SIGSTOP, SIGCHLD, ...) as `Interrupt`:
-                // leave only for SIGINT or SIGTERM, which iceoryx2 records.
-                let leave = match run {
-                    WaitSetRunResult::TerminationRequest => true,
-                    WaitSetRunResult::Interrupt => SignalHandler::termination_requested(),
-                    _ => false,
-                };
-                if leave {
+                wake.sleep(since, Duration::from_nanos(wait_ns));
+                since = wake.sequence();
+                // iceoryx2's handler restarts the wait after a signal, so a
+                // SIGINT or SIGTERM is seen here within one housekeeping period.
+                if SignalHandler::termination_requested() {
                     break Ok(());
                 }
             }
@@ -306,7 +304,7 @@ impl Harness {
                     if h.successor == me {
                         let last = (h.stamp.tick != NO_TICK).then_some(h.stamp.tick);
                         stage.take_over(last, h.state())?;
-                        guards.extend(attach(&waitset, inputs)?);
+                        wake.listen(input_topics);
                         standby = false;
                         ever_active = true;
                         role = Role::Active;
@@ -323,7 +321,17 @@ impl Harness {
                     metrics: &mut metrics,
                     config: &config,
                 };
-                match stage.step(&mut ctx) {
+                step_allocations.arm();
+                let before = (
+                    allocations::this_thread(),
+                    allocations::this_thread_in_iceoryx2(),
+                );
+                let flow = stage.step(&mut ctx);
+                step_allocations.record(
+                    allocations::this_thread() - before.0,
+                    allocations::this_thread_in_iceoryx2() - before.1,
+                );
+                match flow {
                     Ok(Flow::Continue) => {}
                     Ok(Flow::Finished) => break Ok(()),
                     Err(e) => break Err(e),
@@ -339,37 +347,25 @@ impl Harness {
                 report_at = now + REPORT_NS;
                 let _ = stats.send(metrics.snapshot(role));
                 if ever_active {
-                    writer.offer(&metrics, with_scheduling(stage.extra(), &scheduling));
+                    writer.offer(
+                        &metrics,
+                        with_harness(stage.extra(), &scheduling, &step_allocations),
+                    );
                 }
             }
         };
-        drop(guards);
+        drop(wake);
         drop(writer); // its last periodic record, before the final one
         stage.finish();
         // A spare that never served has nothing to report.
         if ever_active {
             metrics
-                .record(with_scheduling(stage.extra(), &scheduling))
+                .record(with_harness(stage.extra(), &scheduling, &step_allocations))
                 .write(&dir)?;
         }
         let _ = stats.send(metrics.snapshot(Role::Leaving));
         outcome
     }
-}
-
-/// Attaches each of `listeners` to `waitset`.
-fn attach<'w, 'l>(
-    waitset: &'w WaitSet<Svc>,
-    listeners: &'l [Listener<Svc>],
-) -> Result<Vec<WaitSetGuard<'w, 'l, Svc>>> {
-    listeners
-        .iter()
-        .map(|l| {
-            waitset
-                .attach_notification(l)
-                .map_err(|e| anyhow!("cannot attach a listener: {e:?}"))
-        })
-        .collect()
 }
 
 /// Parses a stage's flags, runs `make` to build the stage on its harness, and

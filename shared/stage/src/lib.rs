@@ -1,9 +1,10 @@
 //! The harness every lodestar stage process runs in (docs/design.md's "What each
 //! stage reports"): the iceoryx2 node and services of a pipeline run, an
-//! event-driven loop on a WaitSet (no busy polling), hdrhistogram latency
+//! event-driven loop sleeping on the run's wake board (no busy polling), hdrhistogram latency
 //! recording, periodic stats, make-before-break hand-over between two
 //! instances of a stage, and a clean exit on SIGINT and SIGTERM.
 
+pub mod allocations;
 pub mod bus;
 pub mod clock;
 pub mod config;
@@ -13,6 +14,7 @@ pub mod metrics;
 pub mod prior;
 pub mod scheduling;
 pub mod sequence;
+pub mod wake;
 pub mod window;
 
 pub use bus::{Bus, FrameInput, FrameOutput, Input, Output, Topic};
