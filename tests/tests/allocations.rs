@@ -18,6 +18,7 @@ fn allocations(dir: &std::path::Path, stage: &str) -> serde_json::Value {
 fn stage_loops_allocate_what_their_record_says() {
     let dir = scratch("allocations");
     let scenario = default_scenario(&dir);
+    let run = run_name("allocations");
     let out = Command::new(binary("lodestar"))
         .args([
             "run",
@@ -33,12 +34,15 @@ fn stage_loops_allocate_what_their_record_says() {
         .arg("--out")
         .arg(&dir)
         .arg("--run")
-        .arg(run_name("allocations"))
+        .arg(&run)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .output()
         .expect("lodestar run");
     succeed(out, "lockstep flight, 25 s");
+    // The launcher removes the run's wake board when the flight ends.
+    let board = lodestar_stage::wake::board_path(&run);
+    assert!(!board.exists(), "{} left behind", board.display());
     let count =
         |a: &serde_json::Value, k: &str| a[k].as_u64().unwrap_or_else(|| panic!("{k} in {a}"));
     for stage in ["source", "features", "ransac", "pkf", "control"] {

@@ -13,6 +13,7 @@ use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 use lodestar_messages::unpadded;
 use lodestar_stage::bus::Svc;
+use lodestar_stage::wake::WakeBoard;
 use lodestar_stage::{now_ns, Bus, PipelineConfig};
 
 use super::recorder::{Doorbell, Recorder, Wake};
@@ -47,6 +48,17 @@ const LAST_MESSAGES_NS: u64 = 500_000_000;
 /// per-stage table.
 pub fn launch(args: &LaunchOptions, config: &PipelineConfig) -> Result<String> {
     check_not_running(&config.run)?;
+    // A fresh wake board: one left by a crashed run of this name holds
+    // slots of dead processes.
+    WakeBoard::remove(&config.run);
+    let flown = fly(args, config);
+    // The stages have exited (or never started): nothing sleeps on it now.
+    WakeBoard::remove(&config.run);
+    flown
+}
+
+/// [`launch`] after the checks, between the wake board's removals.
+fn fly(args: &LaunchOptions, config: &PipelineConfig) -> Result<String> {
     let bus = Bus::new(&config.run, "launcher", std::process::id())?;
     let (cleaned, failed) = bus.clean_up_dead_nodes();
     if cleaned + failed > 0 {
