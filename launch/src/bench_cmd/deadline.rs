@@ -64,50 +64,22 @@ fn start_hog() -> Result<Child> {
 
 /// Runs the study.
 pub fn run(args: &DeadlineArgs) -> Result<()> {
-    let cases = [
-        Case {
-            name: "2cores-10hz",
-            rate_hz: 10.0,
-            cores: vec![0, 1],
-            hog: false,
-        },
-        Case {
-            name: "2cores-20hz",
-            rate_hz: 20.0,
-            cores: vec![0, 1],
-            hog: false,
-        },
-        Case {
-            name: "2cores-30hz",
-            rate_hz: 30.0,
-            cores: vec![0, 1],
-            hog: false,
-        },
-        Case {
-            name: "2cores-40hz",
-            rate_hz: 40.0,
-            cores: vec![0, 1],
-            hog: false,
-        },
-        Case {
-            name: "2cores-50hz",
-            rate_hz: 50.0,
-            cores: vec![0, 1],
-            hog: false,
-        },
-        Case {
-            name: "1core-10hz",
-            rate_hz: 10.0,
-            cores: vec![0],
-            hog: false,
-        },
-        Case {
-            name: "2cores-10hz-hog",
-            rate_hz: 10.0,
-            cores: vec![0, 1],
-            hog: true,
-        },
+    // (name, rate, cores, CPU hog on core 1)
+    let table: [(&'static str, f64, &[usize], bool); 7] = [
+        ("2cores-10hz", 10.0, &[0, 1], false),
+        ("2cores-20hz", 20.0, &[0, 1], false),
+        ("2cores-30hz", 30.0, &[0, 1], false),
+        ("2cores-40hz", 40.0, &[0, 1], false),
+        ("2cores-50hz", 50.0, &[0, 1], false),
+        ("1core-10hz", 10.0, &[0], false),
+        ("2cores-10hz-hog", 10.0, &[0, 1], true),
     ];
+    let cases = table.map(|(name, rate_hz, cores, hog)| Case {
+        name,
+        rate_hz,
+        cores: cores.to_vec(),
+        hog,
+    });
     for wanted in &args.cases {
         if !cases.iter().any(|c| c.name == wanted) {
             let names: Vec<_> = cases.iter().map(|c| c.name).collect();

@@ -150,15 +150,15 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
             let stamp = SharedStamp::open(stamp_path)?;
             // SAFETY: the descriptor was inherited from the sender for this peer alone.
             let fd = fd.map(|fd| unsafe { OwnedFd::from_raw_fd(fd) });
-            let (board, wake) = if args.transport == "futex" {
-                let board = WakeBoard::open(stamp_path.rsplit('/').next().unwrap_or("bench"))?;
-                let wake = board.claim()?;
-                wake.listen(1);
-                (Some(board), Some(wake))
-            } else {
-                (None, None)
+            let wake = match args.transport.as_str() {
+                "futex" => {
+                    let run = stamp_path.rsplit('/').next().unwrap_or("bench");
+                    let wake = WakeBoard::open(run)?.claim()?;
+                    wake.listen(1);
+                    Some(wake)
+                }
+                _ => None,
             };
-            drop(board);
             let datagram = match (&fd, args.transport.as_str()) {
                 (Some(fd), "datagram") => Some(UnixDatagram::from(fd.try_clone()?)),
                 _ => None,

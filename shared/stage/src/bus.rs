@@ -250,11 +250,17 @@ impl Bus {
             .map_err(|e| anyhow!("cannot listen on {}: {e:?}", topic.path()))
     }
 
-    fn notifier(&self, topic: &Topic) -> Result<Notifier<Svc>> {
-        self.event(topic)?
+    fn waker(&self, topic: &Topic) -> Result<Waker> {
+        let notifier = self
+            .event(topic)?
             .notifier_builder()
             .create()
-            .map_err(|e| anyhow!("cannot notify on {}: {e:?}", topic.path()))
+            .map_err(|e| anyhow!("cannot notify on {}: {e:?}", topic.path()))?;
+        Ok(Waker {
+            wake: Arc::clone(&self.wake),
+            bit: topic.wake_bit(),
+            notifier,
+        })
     }
 
     fn service<T: Message>(&self, topic: &Topic) -> Result<PortFactoryPubSub<T, ()>> {
@@ -283,8 +289,7 @@ impl Bus {
             .create()
             .map_err(|e| anyhow!("cannot publish on {}: {e:?}", topic.path()))?;
         Ok(Output {
-            notifier: self.notifier(&topic)?,
-            wake: Arc::clone(&self.wake),
+            waker: self.waker(&topic)?,
             subscribers: SubscriberCount::new(move || {
                 service.dynamic_config().number_of_subscribers()
             }),
@@ -337,8 +342,7 @@ impl Bus {
             subscribers: SubscriberCount::new(move || {
                 service.dynamic_config().number_of_subscribers()
             }),
-            notifier: self.notifier(&Topic::Frames)?,
-            wake: Arc::clone(&self.wake),
+            waker: self.waker(&Topic::Frames)?,
             instance: self.instance,
         })
     }
@@ -384,11 +388,26 @@ impl SubscriberCount {
     }
 }
 
+/// How a publisher wakes its topic's subscribers: the stages on the wake
+/// board, then the launcher through iceoryx2's event.
+struct Waker {
+    wake: Arc<WakeBoard>,
+    bit: u64,
+    notifier: Notifier<Svc>,
+}
+
+impl Waker {
+    fn notify(&self) {
+        // A missing listener is not an error: nobody may be subscribed yet.
+        self.wake.ring(self.bit);
+        let _ = self.notifier.notify();
+    }
+}
+
 /// A publisher with its notifier.
 pub struct Output<T: Message> {
     publisher: Publisher<Svc, T, ()>,
-    notifier: Notifier<Svc>,
-    wake: Arc<WakeBoard>,
+    waker: Waker,
     subscribers: SubscriberCount,
     instance: u32,
     topic: Topic,
@@ -425,10 +444,7 @@ impl<T: Message> Output<T> {
     }
 
     fn notify(&self) {
-        // The stages first, then the launcher's WaitSet. A missing listener
-        // is not an error: nobody may be subscribed yet.
-        self.wake.ring(self.topic.wake_bit());
-        let _ = self.notifier.notify();
+        self.waker.notify();
     }
 
     /// Connects subscribers that attached since the last send and delivers
@@ -543,8 +559,7 @@ impl<T: Message> Input<T> {
 /// shared memory and sent without a copy.
 pub struct FrameOutput {
     publisher: Publisher<Svc, [u8], FrameHeader>,
-    notifier: Notifier<Svc>,
-    wake: Arc<WakeBoard>,
+    waker: Waker,
     subscribers: SubscriberCount,
     instance: u32,
 }
@@ -579,8 +594,7 @@ impl FrameOutput {
     }
 
     fn notify(&self) {
-        self.wake.ring(Topic::Frames.wake_bit());
-        let _ = self.notifier.notify();
+        self.waker.notify();
     }
 
     /// See [`Output::refresh`].
