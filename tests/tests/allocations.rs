@@ -53,27 +53,23 @@ fn stage_loops_allocate_what_their_record_says() {
         );
         // 251 ticks, 100 warm-up steps: well over 100 steps are counted.
         assert!(count(&a, "steps") >= 100, "{stage}: {a}");
-        // iceoryx2 0.10 allocates the shared state of each sample it loans:
-        // one allocation per publish, and a step publishes at most three
-        // messages (the source: frame, tick, truth).
-        assert!(count(&a, "iceoryx2_max_per_step") <= 3, "{stage}: {a}");
-    }
-    // The command loop allocates nothing of its own.
-    let control = allocations(&dir, "control");
-    assert_eq!(count(&control, "total"), 0, "control allocates: {control}");
-    // The source allocates only when rayon's job queue takes a new block
-    // (one in about 63 frames it renders); measured: 1 in 82 steps.
-    let source = allocations(&dir, "source");
-    assert!(
-        count(&source, "steps_allocating") * 30 <= count(&source, "steps"),
-        "source allocates in many steps: {source}"
-    );
-    // Not yet allocation-free (measured 2026-12-18, per step after warm-up):
-    // features 184 (keypoints, descriptors, candidate lists), ransac 11 and
-    // pkf 16 (dynamic matrices and sample vectors). Bounds that catch a
-    // regression, not the target of zero.
-    for (stage, most) in [("features", 1000), ("ransac", 60), ("pkf", 80)] {
-        let a = allocations(&dir, stage);
-        assert!(count(&a, "max_per_step") <= most, "{stage}: {a}");
+        // iceoryx2 0.10's `ipc::Service` allocates the shared state of each
+        // sample it loans; lodestar's service type recycles those blocks
+        // (`lodestar_stage::service`), so no loan after warm-up allocates.
+        assert_eq!(count(&a, "iceoryx2_max_per_step"), 0, "{stage}: {a}");
+        // No step after warm-up allocates: the loops reuse buffers sized at
+        // start (for the map, the frame and the message capacities), and the
+        // source's render bands are threads started once that share no heap
+        // queue. Counted on the stage's thread...
+        assert_eq!(count(&a, "total"), 0, "{stage} allocates in its loop: {a}");
+        // ...and on every other thread of the process while a step runs
+        // (the render helpers; the record writer works beside the loop and
+        // is left out). OpenCV's C++ allocations are not seen by Rust's
+        // allocator.
+        assert_eq!(
+            count(&a, "process_total"),
+            0,
+            "{stage}: another thread allocates during steps: {a}"
+        );
     }
 }

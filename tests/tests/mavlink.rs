@@ -389,7 +389,11 @@ fn a_swapped_and_killed_bridge_on_a_dead_link_leaves_the_flight_unchanged() {
         report["restarts"]
     );
     let m = &report["bridges"]["mavlink"];
-    assert_eq!(m["instances"].as_u64(), Some(3), "{m}");
+    // Three instances flew (the first, the swap's, the restart's), but one
+    // killed before its first once-a-second record leaves none behind (seen
+    // under the full suite's load), so two records are also a pass.
+    let instances = m["instances"].as_u64().unwrap();
+    assert!((2..=3).contains(&instances), "{m}");
     // The refused link is counted, and the estimates it could not send dropped.
     assert!(m["link_errors"].as_u64().unwrap() >= 3, "{m}");
     assert!(m["dropped"].as_u64().unwrap() >= 40, "{m}");

@@ -10,7 +10,7 @@ use hdrhistogram::Histogram;
 use lodestar_features::{Detector, DetectorKind, Grid};
 use lodestar_geometry::PinholeCamera;
 use lodestar_mapdb::{
-    match_frame, match_frame_guided_counted, FrameMatchOptions, MapDatabase, MatchFunnel,
+    match_frame, Correspondence, FrameMatchOptions, GuidedMatcher, MapDatabase, MatchFunnel,
 };
 use lodestar_messages::{CorrespondenceMsg, EstimateMsg, Matches, Stamp, MAX_CORRESPONDENCES};
 use lodestar_stage::bus::FrameInput;
@@ -21,6 +21,9 @@ use lodestar_stage::{
     main_of, now_ns, Context, Flow, FrameSequence, Harness, Input, Output, Stage, TickWindow, Topic,
 };
 use lodestar_world::World;
+
+/// The smallest scale a frame is shrunk to before detection.
+const MIN_DETECTION_SCALE: f64 = 0.4;
 
 struct Features {
     detector: Detector,
@@ -36,6 +39,13 @@ struct Features {
     estimates: Input<EstimateMsg>,
     out: Output<Matches>,
     prior: Guide,
+    /// The frame's features, the guided matcher and the ranking of its
+    /// matches: buffers reused from frame to frame.
+    features: lodestar_features::Features,
+    matcher: GuidedMatcher,
+    ranked: Vec<usize>,
+    /// The matches of a frame without a prior (the whole map searched).
+    unguided_matches: Vec<Correspondence>,
     sequence: FrameSequence,
     /// The ticks believed, for frames and estimates alike: one stamped far
     /// ahead would otherwise lock the frame sequence or the guide on it.
@@ -113,6 +123,11 @@ impl Features {
         h.wake_on(&Topic::Frames)?;
         h.wake_on(&Topic::Estimates)?;
         let bus = h.bus();
+        // Buffers sized for the flight's frames and the map, so the loop never grows them.
+        let map_family = map.family();
+        let (max_features, landmarks) = (config.max_features, map.landmarks.len());
+        let frame_size = (config.camera.width as usize, config.camera.height as usize);
+        detector.reserve_for(frame_size.0, frame_size.1, MIN_DETECTION_SCALE);
         Ok(Self {
             detector,
             heights: world.height_range(),
@@ -133,6 +148,10 @@ impl Features {
             estimates: bus.input(Topic::Estimates, 8)?,
             out: bus.output(Topic::Matches)?,
             prior: Guide::new(h.config()),
+            features: lodestar_features::Features::with_capacity(map_family, max_features),
+            matcher: GuidedMatcher::with_capacity(max_features, landmarks, frame_size),
+            ranked: Vec::with_capacity(MAX_CORRESPONDENCES),
+            unguided_matches: Vec::new(),
             sequence: FrameSequence::new(config.frame_every),
             window: TickWindow::new(&config),
             unguided: 0,
@@ -171,26 +190,27 @@ impl Stage for Features {
                 let c = p.pose.centre;
                 let ground = self.world.height(c.x, c.y).unwrap_or(self.heights.0);
                 let gsd = (c.z - ground).max(1.0) / fx.min(fy);
-                (gsd / self.template_gsd).clamp(0.4, 1.0)
+                (gsd / self.template_gsd).clamp(MIN_DETECTION_SCALE, 1.0)
             }
             _ => 1.0,
         };
         self.scales = (self.scales.0 + scale, self.scales.1 + 1);
         let (wall0, cpu0) = (now_ns(), thread_cpu_ns());
         let phases = &mut self.phases;
+        let features = &mut self.features;
         let found = self
             .detector
-            .detect_scaled(frame.payload(), size.0, size.1, scale)
-            .and_then(|features| {
+            .detect_scaled_into(frame.payload(), size.0, size.1, scale, features)
+            .and_then(|()| {
                 let (wall1, cpu1) = (now_ns(), thread_cpu_ns());
                 let _ = phases
                     .detect_wall
                     .record(wall1.saturating_sub(wall0).max(1));
                 let _ = phases.detect_cpu.record(cpu1.saturating_sub(cpu0).max(1));
                 let (correspondences, funnel) = match &prior {
-                    Some(p) => match_frame_guided_counted(
+                    Some(p) => self.matcher.match_frame(
                         &self.map,
-                        &features,
+                        features,
                         &camera,
                         size,
                         p,
@@ -199,8 +219,11 @@ impl Stage for Features {
                     )?,
                     None => {
                         // The whole map: every feature has candidates; the
-                        // ratio test and the mutual check are not told apart.
-                        let all = match_frame(&self.map, &features, None, &self.options)?;
+                        // ratio test and the mutual check are not told apart
+                        // (allocates: only until the first estimate).
+                        self.unguided_matches =
+                            match_frame(&self.map, features, None, &self.options)?;
+                        let all = &self.unguided_matches;
                         let funnel = MatchFunnel {
                             predicted_landmarks: self.map.landmarks.len(),
                             with_candidates: features.len(),
@@ -208,7 +231,7 @@ impl Stage for Features {
                             mutual_passed: all.len(),
                             ..MatchFunnel::default()
                         };
-                        (all, funnel)
+                        (all.as_slice(), funnel)
                     }
                 };
                 let _ = phases
@@ -217,13 +240,7 @@ impl Stage for Features {
                 let _ = phases
                     .match_cpu
                     .record(thread_cpu_ns().saturating_sub(cpu1).max(1));
-                Ok((
-                    lodestar_mapdb::FrameMatches {
-                        features: features.len(),
-                        correspondences,
-                    },
-                    funnel,
-                ))
+                Ok((features.len(), correspondences, funnel))
             });
         drop(frame);
         let mut msg = Matches {
@@ -234,22 +251,32 @@ impl Stage for Features {
             ..Default::default()
         };
         match found {
-            Ok((m, funnel)) => {
-                msg.features = m.features as u32;
+            Ok((features, correspondences, funnel)) => {
+                msg.features = features as u32;
                 msg.predicted_landmarks = funnel.predicted_landmarks as u32;
                 msg.with_candidates = funnel.with_candidates as u32;
                 msg.ratio_passed = funnel.ratio_passed as u32;
-                let mut best = m.correspondences;
-                best.sort_by(|a, b| a.ratio.total_cmp(&b.ratio));
+                // The best first by ratio, ties in match order (a stable
+                // order, sorted without a scratch buffer).
+                let best = &mut self.ranked;
+                best.clear();
+                best.extend(0..correspondences.len());
+                best.sort_unstable_by(|&a, &b| {
+                    correspondences[a]
+                        .ratio
+                        .total_cmp(&correspondences[b].ratio)
+                        .then(a.cmp(&b))
+                });
                 best.truncate(MAX_CORRESPONDENCES);
-                for (slot, c) in msg.correspondences.iter_mut().zip(&best) {
+                msg.count = best.len() as u32;
+                let best = best.iter().map(|&i| &correspondences[i]);
+                for (slot, c) in msg.correspondences.iter_mut().zip(best) {
                     *slot = CorrespondenceMsg {
                         pixel: c.pixel.into(),
                         landmark: c.landmark.into(),
                         score: c.ratio as f64,
                     };
                 }
-                msg.count = best.len() as u32;
             }
             Err(e) => ctx.metrics.note_error(&format!("frame {tick}: {e}")),
         }

@@ -9,11 +9,11 @@ use std::collections::VecDeque;
 use std::time::Duration;
 
 use anyhow::{ensure, Result};
-use lodestar_filter::{BearingNoise, ElevationForm, Estimate, Pkf, Timeline};
-use lodestar_messages::{EstimateMsg, Fix, FixStatus, Stamp, Tick};
+use lodestar_filter::{BearingFrame, BearingNoise, ElevationForm, Estimate, Pkf, Timeline};
+use lodestar_messages::{EstimateMsg, Fix, FixStatus, Stamp, Tick, MAX_BEARINGS};
 use lodestar_stage::{
-    bearing_frame, main_of, now_ns, Context, Flow, Harness, Input, Mode, Output, Stage, TickWindow,
-    Topic,
+    fill_bearing_frame, main_of, now_ns, Context, Flow, Harness, Input, Mode, Output, Stage,
+    TickWindow, Topic,
 };
 use nalgebra::{Matrix6, Vector3, Vector6};
 
@@ -46,6 +46,12 @@ struct PkfStage {
     /// Fixes for ticks not yet predicted to (their tick message is still on
     /// its way): at most one a tick, at most [`EARLY_MAX`].
     early: Vec<Fix>,
+    /// The step's ticks and fixes, kept between steps so the loop reuses
+    /// their capacity instead of allocating.
+    step_ticks: Vec<Tick>,
+    step_fixes: Vec<Fix>,
+    /// The fix being applied, as the filter takes it (its storage reused).
+    frame: BearingFrame,
     /// The ticks this stage believes (ticks and fixes outside are rejected).
     window: TickWindow,
     /// Early fixes dropped: a second one for a tick, or past [`EARLY_MAX`].
@@ -101,11 +107,14 @@ impl PkfStage {
             ticks: bus.input(Topic::Ticks, 64)?,
             fixes: bus.input(Topic::Fixes, 64)?,
             out: bus.output(Topic::Estimates)?,
-            early: Vec::new(),
+            early: Vec::with_capacity(EARLY_MAX + 64),
+            step_ticks: Vec::with_capacity(64),
+            step_fixes: Vec::with_capacity(EARLY_MAX + 64),
+            frame: BearingFrame::independent(Vec::with_capacity(MAX_BEARINGS)),
             window: TickWindow::new(&config),
             early_dropped: 0,
             early_peak: 0,
-            applied: VecDeque::new(),
+            applied: VecDeque::with_capacity(HISTORY),
             predecessor_served: None,
             mode: config.mode,
             fix_wait_ns: (FIX_WAIT * config.dt * 1e9) as u64,
@@ -151,14 +160,7 @@ impl PkfStage {
     fn on_tick(&mut self, ctx: &mut Context, t: &Tick) -> Result<()> {
         let now = now_ns();
         match self.timeline.as_mut() {
-            None => {
-                self.timeline = Some(Timeline::new(
-                    self.filter,
-                    self.initial,
-                    t.stamp.tick,
-                    HISTORY,
-                ))
-            }
+            None => self.timeline = Some(timeline(self.filter, self.initial, t.stamp.tick)),
             // Already predicted to: a resend, or history after a hand-over.
             Some(timeline) if t.stamp.tick <= timeline.current_tick() => return Ok(()),
             Some(timeline) => {
@@ -196,8 +198,8 @@ impl PkfStage {
             return Ok(true); // applied already, here or by the predecessor
         }
         if f.status() == Some(FixStatus::Ok) {
-            let frame = bearing_frame(f);
-            match timeline.correct_frame(tick, &frame) {
+            fill_bearing_frame(&mut self.frame, f);
+            match timeline.correct_frame(tick, &self.frame) {
                 Ok(c) => {
                     self.bearings_accepted += c.accepted as u64;
                     self.bearings_rejected += c.rejected.len() as u64;
@@ -209,10 +211,10 @@ impl PkfStage {
                 }
             }
         }
-        self.applied.push_back(tick);
-        while self.applied.len() > HISTORY {
+        while self.applied.len() >= HISTORY {
             self.applied.pop_front();
         }
+        self.applied.push_back(tick);
         match self.waiting {
             Some(w) if w.tick == tick => {
                 self.waiting = None;
@@ -247,13 +249,40 @@ impl PkfStage {
     }
 }
 
+/// A timeline of [`HISTORY`] ticks from `estimate` at `tick`, its storage
+/// set aside for one fix a tick (only one is ever applied) of up to
+/// [`MAX_BEARINGS`] bearings: the loop then stores fixes without allocating.
+fn timeline(filter: Pkf, estimate: Estimate, tick: u64) -> Timeline<Pkf> {
+    let mut timeline = Timeline::new(filter, estimate, tick, HISTORY);
+    timeline.reserve_frames(1, MAX_BEARINGS);
+    timeline
+}
+
+/// Sorts `fixes` by tick, stably, in place and without allocating.
+fn insertion_sort_by_tick(fixes: &mut [Fix]) {
+    for i in 1..fixes.len() {
+        let mut j = i;
+        while j > 0 && fixes[j - 1].stamp.tick > fixes[j].stamp.tick {
+            fixes.swap(j - 1, j);
+            j -= 1;
+        }
+    }
+}
+
 impl Stage for PkfStage {
     fn step(&mut self, ctx: &mut Context) -> Result<Flow> {
-        let mut ticks = self.ticks.drain_within(&mut self.window, ctx.metrics);
-        ticks.sort_by_key(|t| t.stamp.tick);
-        let mut fixes = std::mem::take(&mut self.early);
+        let mut ticks = std::mem::take(&mut self.step_ticks);
+        ticks.clear();
+        ticks.extend(self.ticks.drain_within(&mut self.window, ctx.metrics));
+        ticks.sort_unstable_by_key(|t| t.stamp.tick);
+        let mut fixes = std::mem::take(&mut self.step_fixes);
+        fixes.clear();
+        fixes.append(&mut self.early);
         fixes.extend(self.fixes.drain_within(&mut self.window, ctx.metrics));
-        fixes.sort_by_key(|f| f.stamp.tick);
+        // Stable, so a tick's fixes stay in arrival order; by insertion, as
+        // the few fixes of a step need no scratch buffer (`sort_by_key` may
+        // allocate one).
+        insertion_sort_by_tick(&mut fixes);
         // Interleave by tick: a fix is applied once its tick has been predicted to.
         let mut fi = 0;
         for t in &ticks {
@@ -270,6 +299,8 @@ impl Stage for PkfStage {
                 self.early.push(*f);
             }
         }
+        self.step_ticks = ticks;
+        self.step_fixes = fixes;
         self.bound_early(ctx);
         self.early_peak = self.early_peak.max(self.early.len());
         if self.mode == Mode::Realtime {
@@ -326,7 +357,7 @@ impl Stage for PkfStage {
             x: Vector6::from_column_slice(&state[..6]),
             p: Matrix6::from_row_slice(&state[6..42]),
         };
-        self.timeline = Some(Timeline::new(self.filter, estimate, tick, HISTORY));
+        self.timeline = Some(timeline(self.filter, estimate, tick));
         let waiting = state.len() >= 45 && state[42] == 1.0;
         // Waiting for its fix: that fix is still to be applied here.
         self.predecessor_served = if waiting {

@@ -7,9 +7,11 @@
 
 use anyhow::Result;
 use lodestar_geometry::{
-    estimate_pose, fix_bearings, FixNoise, PinholeCamera, PoseError, PoseOptions,
+    BearingPicker, FixNoise, PinholeCamera, PoseError, PoseOptions, PoseWorkspace,
 };
-use lodestar_messages::{BearingMsg, EstimateMsg, Fix, FixStatus, Matches, Stamp};
+use lodestar_messages::{
+    BearingMsg, EstimateMsg, Fix, FixStatus, Matches, Stamp, MAX_CORRESPONDENCES,
+};
 use lodestar_stage::prior::{pose_prior, Guide};
 use lodestar_stage::{
     main_of, now_ns, Context, Flow, FrameSequence, Harness, Input, Output, Stage, TickWindow, Topic,
@@ -30,6 +32,13 @@ struct Ransac {
     /// ahead would otherwise lock the frame sequence or the guide on it.
     window: TickWindow,
     by_status: [u64; 4],
+    /// The frame's pixels and landmarks, the estimator's vectors and the
+    /// bearing picker's: kept from frame to frame, so a warm loop does not
+    /// allocate.
+    pixels: Vec<Vector2<f64>>,
+    points: Vec<Vector3<f64>>,
+    workspace: PoseWorkspace,
+    picker: BearingPicker,
 }
 
 impl Ransac {
@@ -48,6 +57,11 @@ impl Ransac {
             sequence: FrameSequence::new(frame_every),
             window: TickWindow::new(h.config()),
             by_status: [0; 4],
+            // A frame brings at most MAX_CORRESPONDENCES matches.
+            pixels: Vec::with_capacity(MAX_CORRESPONDENCES),
+            points: Vec::with_capacity(MAX_CORRESPONDENCES),
+            workspace: PoseWorkspace::with_capacity(MAX_CORRESPONDENCES),
+            picker: BearingPicker::with_capacity(MAX_CORRESPONDENCES),
         })
     }
 }
@@ -75,8 +89,11 @@ impl Stage for Ransac {
         if !self.sequence.admit(tick, ctx.metrics) {
             return Ok(Flow::Continue);
         }
-        let pixels: Vec<Vector2<f64>> = m.entries().iter().map(|c| c.pixel.into()).collect();
-        let points: Vec<Vector3<f64>> = m.entries().iter().map(|c| c.landmark.into()).collect();
+        let (pixels, points) = (&mut self.pixels, &mut self.points);
+        pixels.clear();
+        pixels.extend(m.entries().iter().map(|c| Vector2::from(c.pixel)));
+        points.clear();
+        points.extend(m.entries().iter().map(|c| Vector3::from(c.landmark)));
         let capture_ns = m.stamp.capture_ns;
         drop(sample);
 
@@ -99,7 +116,14 @@ impl Stage for Ransac {
             matches: pixels.len() as u32,
             ..Default::default()
         };
-        match estimate_pose(&self.camera, &pixels, &points, &options, prior.as_ref()) {
+        let estimated = self.workspace.estimate(
+            &self.camera,
+            (pixels, points),
+            None,
+            &options,
+            prior.as_ref(),
+        );
+        match estimated {
             Ok(pose_fix) => {
                 let a = pose_fix.pose.rotation;
                 let attitude_world = pose_fix.attitude_covariance_world();
@@ -122,10 +146,10 @@ impl Stage for Ransac {
                     fix.attitude_covariance =
                         std::array::from_fn(|i| std::array::from_fn(|j| c[(i, j)]));
                 }
-                let bearings = fix_bearings(
+                let bearings = self.picker.pick(
                     &self.camera,
                     &pose_fix.pose,
-                    (&pixels, &points),
+                    (pixels, points),
                     &pose_fix.inliers,
                     config.max_bearings,
                     noise,
@@ -145,7 +169,7 @@ impl Stage for Ransac {
                         std::array::from_fn(|i| std::array::from_fn(|j| c[(3 + i, 3 + j)]));
                 }
                 fix.bearing_count = bearings.len() as u32;
-                for (slot, b) in fix.bearings.iter_mut().zip(&bearings) {
+                for (slot, b) in fix.bearings.iter_mut().zip(bearings) {
                     *slot = BearingMsg {
                         landmark: b.landmark.into(),
                         phi: b.phi,
@@ -153,6 +177,7 @@ impl Stage for Ransac {
                         tan_sigma: b.tan_sigma,
                     };
                 }
+                self.workspace.recycle(pose_fix);
             }
             Err(e) => fix.status = status_of(&e) as u32,
         }

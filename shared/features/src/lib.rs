@@ -192,6 +192,21 @@ pub struct Features {
 }
 
 impl Features {
+    /// No points, of `family`: a buffer for [`Detector::detect_into`].
+    pub fn empty(family: DescriptorFamily) -> Self {
+        Self::with_capacity(family, 0)
+    }
+
+    /// No points yet, room for `points` of `family`.
+    pub fn with_capacity(family: DescriptorFamily, points: usize) -> Self {
+        Self {
+            points: Vec::with_capacity(points),
+            responses: Vec::with_capacity(points),
+            descriptors: Mat::default(),
+            family,
+        }
+    }
+
     /// Number of points.
     pub fn len(&self) -> usize {
         self.points.len()
@@ -223,8 +238,25 @@ pub struct Detector {
     configured_features: usize,
     budget: Option<Duration>,
     spread: Option<Grid>,
+    /// Buffers kept from frame to frame.
+    scratch: DetectScratch,
     /// Time of the last extraction.
     pub last_time: Duration,
+}
+
+/// What a [`Detector`] reuses from one frame to the next, so that a warm
+/// detector allocates nothing on the Rust side (OpenCV's own buffers are
+/// C++'s).
+#[derive(Default)]
+struct DetectScratch {
+    /// The frame shrunk to the match resolution.
+    small: Vec<u8>,
+    shrink: Downscaler,
+    /// Each candidate's grid cell and response.
+    cells: Vec<(usize, f32)>,
+    spread: CellSpread,
+    /// Kept points, strongest first.
+    order: Vec<usize>,
 }
 
 /// Candidates a spread detector finds per point it keeps.
@@ -251,35 +283,83 @@ impl Grid {
     }
 }
 
-/// Indices of at most `keep` of the points `(cell, response)`, taken a cell
-/// at a time in turn, each cell's strongest first, until `keep` are taken or
-/// none are left: cells with few points give all they have, the rest share
-/// the remainder evenly.
+/// [`CellSpread::take`] into a new vector.
+#[cfg(test)]
 fn spread_over_cells(points: &[(usize, f32)], cells: usize, keep: usize) -> Vec<usize> {
-    let mut by_cell: Vec<Vec<usize>> = vec![Vec::new(); cells];
-    for (i, &(cell, _)) in points.iter().enumerate() {
-        by_cell[cell].push(i);
+    let mut spread = CellSpread::default();
+    spread.take(points, cells, keep).to_vec()
+}
+
+/// The buffers of [`CellSpread::take`], kept between frames: flat, so that
+/// they stop growing once they hold a frame's candidates.
+#[derive(Default)]
+struct CellSpread {
+    /// Where each cell's points start in `members` (one more than cells).
+    starts: Vec<usize>,
+    /// Each cell's points not yet taken end here.
+    ends: Vec<usize>,
+    /// The points, cell by cell, each cell's weakest first.
+    members: Vec<usize>,
+    /// The points taken, in the order taken.
+    order: Vec<usize>,
+}
+
+impl CellSpread {
+    /// Room for `points` points over `cells` cells.
+    fn reserve(&mut self, points: usize, cells: usize) {
+        self.starts.reserve(cells + 1);
+        self.ends.reserve(cells);
+        self.members.reserve(points);
+        self.order.reserve(points);
     }
-    for members in &mut by_cell {
-        // Weakest first, so that `pop` takes the strongest.
-        members.sort_by(|&a, &b| points[a].1.total_cmp(&points[b].1));
-    }
-    let mut order = Vec::with_capacity(keep.min(points.len()));
-    while order.len() < keep {
-        let before = order.len();
-        for members in &mut by_cell {
-            if order.len() == keep {
+
+    /// Indices of at most `keep` of the points `(cell, response)`, taken a
+    /// cell at a time in turn, each cell's strongest first, until `keep` are
+    /// taken or none are left: cells with few points give all they have, the
+    /// rest share the remainder evenly.
+    fn take(&mut self, points: &[(usize, f32)], cells: usize, keep: usize) -> &[usize] {
+        // A counting sort by cell, then each cell by response.
+        self.starts.clear();
+        self.starts.resize(cells + 1, 0);
+        for &(cell, _) in points {
+            self.starts[cell + 1] += 1;
+        }
+        for c in 1..=cells {
+            self.starts[c] += self.starts[c - 1];
+        }
+        self.ends.clear();
+        self.ends.extend_from_slice(&self.starts[..cells]);
+        self.members.clear();
+        self.members.resize(points.len(), 0);
+        for (i, &(cell, _)) in points.iter().enumerate() {
+            self.members[self.ends[cell]] = i;
+            self.ends[cell] += 1;
+        }
+        for c in 0..cells {
+            // Weakest first, so that the strongest is taken from the end; ties
+            // in index order, as a stable sort would leave them (an unstable
+            // sort needs no scratch buffer).
+            self.members[self.starts[c]..self.ends[c]]
+                .sort_unstable_by(|&a, &b| points[a].1.total_cmp(&points[b].1).then(a.cmp(&b)));
+        }
+        self.order.clear();
+        while self.order.len() < keep {
+            let before = self.order.len();
+            for c in 0..cells {
+                if self.order.len() == keep {
+                    break;
+                }
+                if self.ends[c] > self.starts[c] {
+                    self.ends[c] -= 1;
+                    self.order.push(self.members[self.ends[c]]);
+                }
+            }
+            if self.order.len() == before {
                 break;
             }
-            if let Some(i) = members.pop() {
-                order.push(i);
-            }
         }
-        if order.len() == before {
-            break;
-        }
+        &self.order
     }
-    order
 }
 
 /// Scale between ORB's pyramid levels.
@@ -362,6 +442,7 @@ impl Detector {
             configured_features: max_features,
             budget: None,
             spread: None,
+            scratch: DetectScratch::default(),
             last_time: Duration::ZERO,
         })
     }
@@ -381,6 +462,30 @@ impl Detector {
         self.spread = Some(grid);
         self.inner = create(self.kind, self.candidates())?;
         Ok(self)
+    }
+
+    /// Grows the detector's buffers for frames of `width` x `height`
+    /// shrunk to no less than `min_scale`, so that such frames never make
+    /// them grow (the limit's candidates included).
+    pub fn reserve_for(&mut self, width: usize, height: usize, min_scale: f64) {
+        let pixels = width * height;
+        let candidates = self
+            .candidates()
+            .max(self.configured_features * CANDIDATES_PER_POINT);
+        let s = &mut self.scratch;
+        s.small.reserve(pixels);
+        s.cells.reserve(candidates);
+        s.spread
+            .reserve(candidates, self.spread.map_or(1, |g| g.cells()));
+        s.order.reserve(candidates);
+        // An output sample covers at most 1 / scale inputs and straddles one more.
+        let per = (1.0 / min_scale.clamp(1e-3, 1.0)).ceil() as usize + 1;
+        for (taps, n) in [(&mut s.shrink.cols, width), (&mut s.shrink.rows, height)] {
+            taps.first.reserve(n);
+            taps.weights.reserve(n * per);
+        }
+        s.shrink.tmp.reserve(pixels);
+        s.shrink.row.reserve(width);
     }
 
     fn candidates(&self) -> usize {
@@ -412,17 +517,41 @@ impl Detector {
         height: usize,
         scale: f64,
     ) -> Result<Features, FeatureError> {
+        let mut out = Features::empty(self.kind.family());
+        self.detect_scaled_into(image, width, height, scale, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`Detector::detect_scaled`] into `out`, whose buffers are reused: a
+    /// stage that keeps one `Features` allocates nothing here once warm.
+    pub fn detect_scaled_into(
+        &mut self,
+        image: &[u8],
+        width: usize,
+        height: usize,
+        scale: f64,
+        out: &mut Features,
+    ) -> Result<(), FeatureError> {
         if !(scale > 0.0 && scale < 0.95) {
-            return self.detect(image, width, height);
+            return self.detect_into(image, width, height, out);
         }
-        let (small, w, h) = downscale(image, width, height, scale)?;
-        let mut f = self.detect(&small, w, h)?;
+        let mut small = std::mem::take(&mut self.scratch.small);
+        let shrunk = self
+            .scratch
+            .shrink
+            .shrink(image, width, height, scale, &mut small);
+        let detected = shrunk.and_then(|(w, h)| {
+            self.detect_into(&small, w, h, out)?;
+            Ok((w, h))
+        });
+        self.scratch.small = small;
+        let (w, h) = detected?;
         let (sx, sy) = (width as f64 / w as f64, height as f64 / h as f64);
-        for p in &mut f.points {
+        for p in &mut out.points {
             p.x = (p.x + 0.5) * sx - 0.5;
             p.y = (p.y + 0.5) * sy - 0.5;
         }
-        Ok(f)
+        Ok(())
     }
 
     /// Features of an 8-bit gray image, `width * height` bytes row-major.
@@ -432,14 +561,20 @@ impl Detector {
         width: usize,
         height: usize,
     ) -> Result<Features, FeatureError> {
-        if image.len() != width * height {
-            return Err(FeatureError::ImageSize {
-                got: image.len(),
-                expected: width * height,
-                width,
-                height,
-            });
-        }
+        let mut out = Features::empty(self.kind.family());
+        self.detect_into(image, width, height, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`Detector::detect`] into `out`, reusing its buffers.
+    pub fn detect_into(
+        &mut self,
+        image: &[u8],
+        width: usize,
+        height: usize,
+        out: &mut Features,
+    ) -> Result<(), FeatureError> {
+        check_image_size(image, width, height)?;
         let start = Instant::now();
         let mat = Mat::new_rows_cols_with_data(height as i32, width as i32, image)?;
         debug_assert_eq!(mat.typ(), CV_8UC1);
@@ -450,11 +585,18 @@ impl Detector {
             // detection alone.
             let mut found: Vector<KeyPoint> = Vector::new();
             self.inner.detect(&mat, &mut found, &cv::no_array())?;
-            let cells: Vec<(usize, f32)> = found
-                .iter()
-                .map(|k| (grid.cell(k.pt().x, k.pt().y, width, height), k.response()))
-                .collect();
-            for i in spread_over_cells(&cells, grid.cells(), self.max_features) {
+            let cells = &mut self.scratch.cells;
+            cells.clear();
+            cells.extend(
+                found
+                    .iter()
+                    .map(|k| (grid.cell(k.pt().x, k.pt().y, width, height), k.response())),
+            );
+            let taken = self
+                .scratch
+                .spread
+                .take(cells, grid.cells(), self.max_features);
+            for &i in taken {
                 keypoints.push(found.get(i)?);
             }
             self.inner.compute(&mat, &mut keypoints, &mut descriptors)?;
@@ -467,15 +609,18 @@ impl Detector {
                 false,
             )?;
         }
-        // Keep the strongest `max_features` (SIFT and AKAZE ignore or lack a limit).
-        let mut order: Vec<usize> = (0..keypoints.len()).collect();
+        // Keep the strongest `max_features` (SIFT and AKAZE ignore or lack a
+        // limit); ties in index order, as a stable sort would leave them.
+        let order = &mut self.scratch.order;
+        order.clear();
+        order.extend(0..keypoints.len());
         if order.len() > self.max_features {
-            order.sort_by(|&a, &b| {
+            order.sort_unstable_by(|&a, &b| {
                 let (ra, rb) = (
                     keypoints.get(a).map_or(0.0, |k| k.response()),
                     keypoints.get(b).map_or(0.0, |k| k.response()),
                 );
-                rb.total_cmp(&ra)
+                rb.total_cmp(&ra).then(a.cmp(&b))
             });
             order.truncate(self.max_features);
         }
@@ -486,8 +631,9 @@ impl Detector {
             family.mat_type(),
             cv::Scalar::all(0.0),
         )?;
-        let mut points = Vec::with_capacity(order.len());
-        let mut responses = Vec::with_capacity(order.len());
+        let (points, responses) = (&mut out.points, &mut out.responses);
+        points.clear();
+        responses.clear();
         for (row, &i) in order.iter().enumerate() {
             let k = keypoints.get(i)?;
             points.push(match self.kind {
@@ -508,12 +654,9 @@ impl Detector {
                 self.set_limit(grown)?;
             }
         }
-        Ok(Features {
-            points,
-            responses,
-            descriptors: kept,
-            family,
-        })
+        out.descriptors = kept;
+        out.family = family;
+        Ok(())
     }
 
     fn set_limit(&mut self, n: usize) -> opencv::Result<()> {
@@ -621,35 +764,42 @@ pub fn match_descriptors(
 /// The input samples each output sample of a 1-D area resampling covers:
 /// `per` consecutive ones from a first, with weights summing to one
 /// (unused taps weigh nothing).
+#[derive(Default)]
 struct Taps {
+    /// Input and output lengths they were made for.
+    n_in: usize,
+    n_out: usize,
     per: usize,
     first: Vec<usize>,
     weights: Vec<f32>,
 }
 
 impl Taps {
-    fn new(n_in: usize, n_out: usize) -> Self {
+    /// Makes the taps for `n_in` inputs to `n_out` outputs, unless they
+    /// are already those (the buffers are reused).
+    fn prepare(&mut self, n_in: usize, n_out: usize) {
+        if self.n_in == n_in && self.n_out == n_out && !self.first.is_empty() {
+            return;
+        }
         let step = n_in as f64 / n_out as f64;
         // An output spans `step` inputs and straddles at most one more.
         let per = step.ceil() as usize + 1;
-        let mut taps = Self {
-            per,
-            first: Vec::with_capacity(n_out),
-            weights: vec![0.0; n_out * per],
-        };
+        (self.n_in, self.n_out, self.per) = (n_in, n_out, per);
+        self.first.clear();
+        self.weights.clear();
+        self.weights.resize(n_out * per, 0.0);
         for o in 0..n_out {
             let (a, b) = (o as f64 * step, (o + 1) as f64 * step);
             let first = a.floor() as usize;
-            let w = &mut taps.weights[o * per..(o + 1) * per];
+            let w = &mut self.weights[o * per..(o + 1) * per];
             let mut i = first;
             while (i as f64) < b && i < n_in && i - first < per {
                 let cover = (b.min(i as f64 + 1.0) - a.max(i as f64)) / step;
                 w[i - first] = cover.max(0.0) as f32;
                 i += 1;
             }
-            taps.first.push(first);
+            self.first.push(first);
         }
-        taps
     }
 
     fn of(&self, o: usize) -> (usize, &[f32]) {
@@ -657,6 +807,84 @@ impl Taps {
             self.first[o],
             &self.weights[o * self.per..(o + 1) * self.per],
         )
+    }
+}
+
+/// An error unless `image` holds `width * height` bytes.
+fn check_image_size(image: &[u8], width: usize, height: usize) -> Result<(), FeatureError> {
+    if image.len() != width * height {
+        return Err(FeatureError::ImageSize {
+            got: image.len(),
+            expected: width * height,
+            width,
+            height,
+        });
+    }
+    Ok(())
+}
+
+/// Area-averaging shrink ([`downscale`]) that keeps its taps and
+/// intermediate rows from one frame to the next.
+#[derive(Default)]
+struct Downscaler {
+    cols: Taps,
+    rows: Taps,
+    /// The image with its columns shrunk, as floats.
+    tmp: Vec<f32>,
+    row: Vec<f32>,
+}
+
+impl Downscaler {
+    /// [`downscale`] into `out`: the shrunk image's size.
+    fn shrink(
+        &mut self,
+        image: &[u8],
+        width: usize,
+        height: usize,
+        scale: f64,
+        out: &mut Vec<u8>,
+    ) -> Result<(usize, usize), FeatureError> {
+        check_image_size(image, width, height)?;
+        let w = ((width as f64 * scale).round() as usize).max(1);
+        let h = ((height as f64 * scale).round() as usize).max(1);
+        self.cols.prepare(width, w);
+        self.rows.prepare(height, h);
+        let (cols, rows) = (&self.cols, &self.rows);
+        // Columns first, into f32 rows, then rows.
+        let tmp = &mut self.tmp;
+        tmp.clear();
+        tmp.resize(w * height, 0.0);
+        for (src, dst) in image.chunks_exact(width).zip(tmp.chunks_exact_mut(w)) {
+            for (x, d) in dst.iter_mut().enumerate() {
+                let (first, weights) = cols.of(x);
+                let mut v = 0.0;
+                for (k, &c) in weights.iter().enumerate() {
+                    v += src[(first + k).min(width - 1)] as f32 * c;
+                }
+                *d = v;
+            }
+        }
+        out.clear();
+        out.resize(w * h, 0);
+        let row = &mut self.row;
+        row.clear();
+        row.resize(w, 0.0);
+        for (y, dst) in out.chunks_exact_mut(w).enumerate() {
+            let (first, weights) = rows.of(y);
+            row.fill(0.0);
+            for (k, &c) in weights.iter().enumerate() {
+                let src = &tmp[(first + k).min(height - 1) * w..][..w];
+                for (r, &t) in row.iter_mut().zip(src) {
+                    *r += t * c;
+                }
+            }
+            for (d, &v) in dst.iter_mut().zip(row.iter()) {
+                // Half away from zero, as `f32::round` (v >= 0; the difference is exact).
+                let whole = v.min(255.0) as u32;
+                *d = (whole + (v - whole as f32 >= 0.5) as u32).min(255) as u8;
+            }
+        }
+        Ok((w, h))
     }
 }
 
@@ -670,46 +898,8 @@ pub fn downscale(
     height: usize,
     scale: f64,
 ) -> Result<(Vec<u8>, usize, usize), FeatureError> {
-    if image.len() != width * height {
-        return Err(FeatureError::ImageSize {
-            got: image.len(),
-            expected: width * height,
-            width,
-            height,
-        });
-    }
-    let w = ((width as f64 * scale).round() as usize).max(1);
-    let h = ((height as f64 * scale).round() as usize).max(1);
-    let (cols, rows) = (Taps::new(width, w), Taps::new(height, h));
-    // Columns first, into f32 rows, then rows.
-    let mut tmp = vec![0f32; w * height];
-    for (src, dst) in image.chunks_exact(width).zip(tmp.chunks_exact_mut(w)) {
-        for (x, d) in dst.iter_mut().enumerate() {
-            let (first, weights) = cols.of(x);
-            let mut v = 0.0;
-            for (k, &c) in weights.iter().enumerate() {
-                v += src[(first + k).min(width - 1)] as f32 * c;
-            }
-            *d = v;
-        }
-    }
-    let mut out = vec![0u8; w * h];
-    let mut row = vec![0f32; w];
-    for (y, dst) in out.chunks_exact_mut(w).enumerate() {
-        let (first, weights) = rows.of(y);
-        row.fill(0.0);
-        for (k, &c) in weights.iter().enumerate() {
-            let src = &tmp[(first + k).min(height - 1) * w..][..w];
-            for (r, &t) in row.iter_mut().zip(src) {
-                *r += t * c;
-            }
-        }
-        for (d, &v) in dst.iter_mut().zip(&row) {
-            // Half away from zero, as `f32::round` (v >= 0; the difference is exact).
-            let whole = v.min(255.0) as u32;
-            *d = (whole + (v - whole as f32 >= 0.5) as u32).min(255) as u8;
-        }
-    }
+    let mut out = Vec::new();
+    let (w, h) = Downscaler::default().shrink(image, width, height, scale, &mut out)?;
     Ok((out, w, h))
 }
 

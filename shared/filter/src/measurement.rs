@@ -58,7 +58,7 @@ pub struct BearingNoise {
 /// One frame's bearings and the error they share: a camera fix turns every
 /// keypoint into a bearing with the fix's attitude, so the attitude's error
 /// moves all of them together.
-#[derive(Clone, Debug, Default, PartialEq)]
+#[derive(Debug, Default, PartialEq)]
 pub struct BearingFrame {
     /// The bearings; their `tan_sigma` holds their own (independent) part.
     pub bearings: Vec<Bearing>,
@@ -66,6 +66,21 @@ pub struct BearingFrame {
     /// true direction `d` into the measured `d + d × ω`, rad²; `None` when
     /// the bearings' errors are independent.
     pub attitude_covariance: Option<Matrix3<f64>>,
+}
+
+impl Clone for BearingFrame {
+    fn clone(&self) -> Self {
+        Self {
+            bearings: self.bearings.clone(),
+            attitude_covariance: self.attitude_covariance,
+        }
+    }
+
+    /// Reuses `self`'s storage: no allocation when it holds as many bearings.
+    fn clone_from(&mut self, source: &Self) {
+        self.bearings.clone_from(&source.bearings);
+        self.attitude_covariance = source.attitude_covariance;
+    }
 }
 
 impl BearingFrame {

@@ -37,15 +37,18 @@
 //! whose noise covariance adds that shared part, `L Σ_ω Lᵀ`, to the pairs'
 //! own `R` (the paper's filter, eq. 19-21, with the frame's pairs stacked).
 //! Taken one at a time as independent, the shared error would shrink with
-//! the number of bearings and the covariance would be overconfident.
+//! the number of bearings and the covariance would be overconfident. It is
+//! computed in the equivalent form that needs no stacking (and no heap):
+//! the state augmented with the attitude error, the pairs then independent
+//! and applied one after another with nine-state fixed-size matrices.
 
 use lodestar_flight::MotionModel;
-use nalgebra::{DMatrix, DVector, Matrix2, Matrix2x6, Matrix3, RowVector3, Vector2, Vector3};
+use nalgebra::{Matrix2, Matrix2x6, Matrix3, RowVector3, SMatrix, SVector, Vector2, Vector3};
 
-use crate::update::joseph_update;
+use crate::update::{joseph_step, joseph_update};
 use crate::{
-    check_bearing, correct_sequentially, symmetrize, Bearing, BearingFilter, BearingFrame,
-    BearingNoise, Correction, Estimate, Rejection,
+    check_bearing, correct_sequentially, Bearing, BearingFilter, BearingFrame, BearingNoise,
+    Correction, Estimate, Rejection,
 };
 
 /// Which pseudo-measurement carries the elevation.
@@ -172,68 +175,75 @@ impl Pkf {
     /// error gives every pair and every two pairs: `L Σ_ω Lᵀ`, with `L` the
     /// stacked [`Pkf::attitude_rows`]. Taken one at a time as independent,
     /// the shared error would shrink as if each bearing had its own.
+    ///
+    /// Computed without stacking: the state is augmented with `ω` (mean 0,
+    /// covariance `Σ_ω`, uncorrelated with the state), so that given `ω`
+    /// the pairs are independent, each with rows `[H_k  L_k]` and its own
+    /// `R_k`; they are applied one after another with the Joseph update
+    /// (eq. 20-21) on the nine-state error, and the six-state part is the
+    /// result. This is the stacked update exactly (up to rounding), with
+    /// fixed-size matrices and no heap. Every `H_k`, innovation and `R_k` is
+    /// taken at `prior`, as the stacked update does.
+    ///
+    /// A bearing whose pseudo-measurement fails is rejected with its reason;
+    /// a pair whose innovation covariance is not positive definite or whose
+    /// update is not finite is rejected as
+    /// [`Rejection::SingularInnovation`] and the others still apply (the
+    /// pairs are conditionally independent: leaving one out is a valid
+    /// update with the rest). With none accepted the estimate is `prior`.
     pub fn correct_jointly(
         &self,
         prior: &Estimate,
         bearings: &[Bearing],
         attitude_covariance: &Matrix3<f64>,
     ) -> Correction {
-        let mut rows = Vec::with_capacity(bearings.len());
+        // The error of the augmented state (X - X~, ω) and its covariance
+        // blockdiag(P~, Σ_ω).
+        let mut delta = SVector::<f64, 9>::zeros();
+        let mut p = SMatrix::<f64, 9, 9>::zeros();
+        p.fixed_view_mut::<6, 6>(0, 0).copy_from(&prior.p);
+        p.fixed_view_mut::<3, 3>(6, 6)
+            .copy_from(attitude_covariance);
+        let mut accepted = 0;
         let mut rejected = Vec::new();
         for (i, b) in bearings.iter().enumerate() {
-            match self.pseudo_measurement(prior, b) {
-                Ok(m) => rows.push((i, m, self.attitude_rows(prior, b))),
+            let m = match self.pseudo_measurement(prior, b) {
+                Ok(m) => m,
+                Err(reason) => {
+                    rejected.push((i, reason));
+                    continue;
+                }
+            };
+            let [l_phi, l_lambda] = self.attitude_rows(prior, b);
+            let mut h = SMatrix::<f64, 2, 9>::zeros();
+            h.fixed_view_mut::<2, 6>(0, 0).copy_from(&m.h);
+            h.fixed_view_mut::<1, 3>(0, 6).copy_from(&l_phi);
+            h.fixed_view_mut::<1, 3>(1, 6).copy_from(&l_lambda);
+            // y_k = m_k - H_k X~ (eq. 19) less what the pairs before it explain.
+            let innovation = m.innovation - h * delta;
+            match joseph_step(&delta, &p, &h, &innovation, &m.r) {
+                Ok((d, q)) => {
+                    delta = d;
+                    p = q;
+                    accepted += 1;
+                }
                 Err(reason) => rejected.push((i, reason)),
             }
         }
-        let n = 2 * rows.len();
-        let unchanged = |rejected| Correction {
-            estimate: *prior,
-            accepted: 0,
-            rejected,
-        };
-        if n == 0 {
-            return unchanged(rejected);
+        if accepted == 0 {
+            return Correction {
+                estimate: *prior,
+                accepted,
+                rejected,
+            };
         }
-        let (mut h, mut y) = (DMatrix::zeros(n, 6), DVector::zeros(n));
-        let (mut r, mut l) = (DMatrix::zeros(n, n), DMatrix::zeros(n, 3));
-        for (k, (_, m, att)) in rows.iter().enumerate() {
-            h.view_mut((2 * k, 0), (2, 6)).copy_from(&m.h);
-            y.rows_mut(2 * k, 2).copy_from(&m.innovation);
-            r.view_mut((2 * k, 2 * k), (2, 2)).copy_from(&m.r);
-            l.row_mut(2 * k).copy_from(&att[0]);
-            l.row_mut(2 * k + 1).copy_from(&att[1]);
-        }
-        let sigma = DMatrix::from_column_slice(3, 3, attitude_covariance.as_slice());
-        r += &l * sigma * l.transpose();
-        let p = DMatrix::from_column_slice(6, 6, prior.p.as_slice());
-        let pht = &p * h.transpose();
-        let s = &h * &pht + &r;
-        let s = (&s + s.transpose()) * 0.5;
-        let Some(chol) = s.cholesky() else {
-            let all = rows
-                .iter()
-                .map(|(i, ..)| (*i, Rejection::SingularInnovation));
-            return unchanged(all.chain(rejected).collect());
-        };
-        // K = P Hᵀ S⁻¹ (eq. 20), P = (I - K H) P (I - K H)ᵀ + K R Kᵀ (eq. 21, Joseph).
-        let k = chol.solve(&pht.transpose()).transpose();
-        let x = prior.x + nalgebra::Vector6::from_iterator((&k * &y).iter().copied());
-        let i_kh = DMatrix::identity(6, 6) - &k * &h;
-        let p = &i_kh * p * i_kh.transpose() + &k * r * k.transpose();
         let estimate = Estimate {
-            x,
-            p: symmetrize(&nalgebra::Matrix6::from_iterator(p.iter().copied())),
+            x: prior.x + delta.fixed_rows::<6>(0),
+            p: p.fixed_view::<6, 6>(0, 0).into_owned(),
         };
-        if !estimate.is_finite() {
-            let all = rows
-                .iter()
-                .map(|(i, ..)| (*i, Rejection::SingularInnovation));
-            return unchanged(all.chain(rejected).collect());
-        }
         Correction {
             estimate,
-            accepted: rows.len(),
+            accepted,
             rejected,
         }
     }
@@ -264,5 +274,167 @@ impl BearingFilter for Pkf {
             Some(sigma) => self.correct_jointly(estimate, &frame.bearings, sigma),
             None => self.correct(estimate, &frame.bearings),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::{DMatrix, DVector, Matrix6, Vector6};
+    use rand::{Rng, SeedableRng};
+
+    use super::*;
+
+    /// The joint update as first written: every pair of the frame stacked
+    /// into one measurement whose noise is `blockdiag(R_k) + L Σ_ω Lᵀ`
+    /// (eq. 19-21 with dynamic matrices). The reference for the sequential
+    /// augmented form.
+    fn stacked(
+        pkf: &Pkf,
+        prior: &Estimate,
+        bearings: &[Bearing],
+        sigma: &Matrix3<f64>,
+    ) -> Estimate {
+        let rows: Vec<_> = bearings
+            .iter()
+            .map(|b| {
+                let m = pkf.pseudo_measurement(prior, b).unwrap();
+                (m, pkf.attitude_rows(prior, b))
+            })
+            .collect();
+        let n = 2 * rows.len();
+        let (mut h, mut y) = (DMatrix::zeros(n, 6), DVector::zeros(n));
+        let (mut r, mut l) = (DMatrix::zeros(n, n), DMatrix::zeros(n, 3));
+        for (k, (m, att)) in rows.iter().enumerate() {
+            h.view_mut((2 * k, 0), (2, 6)).copy_from(&m.h);
+            y.rows_mut(2 * k, 2).copy_from(&m.innovation);
+            r.view_mut((2 * k, 2 * k), (2, 2)).copy_from(&m.r);
+            l.row_mut(2 * k).copy_from(&att[0]);
+            l.row_mut(2 * k + 1).copy_from(&att[1]);
+        }
+        let sigma = DMatrix::from_column_slice(3, 3, sigma.as_slice());
+        r += &l * sigma * l.transpose();
+        let p = DMatrix::from_column_slice(6, 6, prior.p.as_slice());
+        let pht = &p * h.transpose();
+        let s = &h * &pht + &r;
+        let s = (&s + s.transpose()) * 0.5;
+        let k = s.cholesky().unwrap().solve(&pht.transpose()).transpose();
+        let x = prior.x + Vector6::from_iterator((&k * &y).iter().copied());
+        let i_kh = DMatrix::identity(6, 6) - &k * &h;
+        let p = &i_kh * p * i_kh.transpose() + &k * r * k.transpose();
+        let p = Matrix6::from_iterator(p.iter().copied());
+        Estimate {
+            x,
+            p: (p + p.transpose()) * 0.5,
+        }
+    }
+
+    /// A random symmetric positive definite matrix with the given scale.
+    fn spd<const N: usize>(rng: &mut impl Rng, scale: f64) -> SMatrix<f64, N, N> {
+        let a = SMatrix::<f64, N, N>::from_fn(|_, _| rng.random_range(-1.0..1.0));
+        (a * a.transpose() + SMatrix::identity() * 0.1) * scale
+    }
+
+    #[test]
+    fn the_sequential_augmented_update_equals_the_stacked_one() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(15);
+        for elevation in [ElevationForm::Paper, ElevationForm::Range] {
+            for trial in 0..20 {
+                let pkf = Pkf {
+                    model: MotionModel {
+                        dt: 0.1,
+                        perturbation_sigma: 0.1,
+                    },
+                    noise: BearingNoise {
+                        landmark_sigma: Vector3::new(0.5, 0.7, 1.1),
+                        tan_phi_sigma: 2e-3,
+                        tan_lambda_sigma: 3e-3,
+                    },
+                    elevation,
+                };
+                let truth = Vector3::new(120.0, -40.0, 800.0);
+                let mut p = spd::<6>(&mut rng, 1.0);
+                for i in 0..3 {
+                    for j in 0..6 {
+                        // Metres for the position, metres a second for the velocity.
+                        p[(i, j)] *= 30.0;
+                        p[(j, i)] *= 30.0;
+                    }
+                }
+                let x = Vector6::from_fn(|i, _| {
+                    let noise = rng.random_range(-20.0..20.0);
+                    if i < 3 {
+                        truth[i] + noise
+                    } else {
+                        noise * 0.1
+                    }
+                });
+                let prior = Estimate { x, p };
+                let sigma = spd::<3>(&mut rng, 1e-5);
+                let bearings: Vec<Bearing> = (0..2 + trial % 12)
+                    .map(|_| {
+                        let landmark = Vector3::new(
+                            truth.x + rng.random_range(-400.0..400.0),
+                            truth.y + rng.random_range(-400.0..400.0),
+                            rng.random_range(0.0..60.0),
+                        );
+                        let mut b = Bearing::exact(&truth, &landmark);
+                        b.phi += rng.random_range(-3e-3..3e-3);
+                        b.lambda += rng.random_range(-3e-3..3e-3);
+                        if rng.random_bool(0.7) {
+                            b.tan_sigma =
+                                Some([rng.random_range(1e-3..5e-3), rng.random_range(1e-3..5e-3)]);
+                        }
+                        b
+                    })
+                    .collect();
+                let c = pkf.correct_jointly(&prior, &bearings, &sigma);
+                assert_eq!(c.accepted, bearings.len());
+                assert!(c.rejected.is_empty());
+                let reference = stacked(&pkf, &prior, &bearings, &sigma);
+                let dx = (c.estimate.x - reference.x).norm() / (reference.x - prior.x).norm();
+                let dp = (c.estimate.p - reference.p).norm() / reference.p.norm();
+                assert!(
+                    dx < 1e-9 && dp < 1e-9,
+                    "{elevation:?} trial {trial}: relative differences x {dx:e}, P {dp:e}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_bad_bearing_is_rejected_and_the_others_still_apply() {
+        let pkf = Pkf {
+            model: MotionModel {
+                dt: 0.1,
+                perturbation_sigma: 0.1,
+            },
+            noise: BearingNoise {
+                landmark_sigma: Vector3::new(0.5, 0.5, 0.5),
+                tan_phi_sigma: 2e-3,
+                tan_lambda_sigma: 2e-3,
+            },
+            elevation: ElevationForm::Range,
+        };
+        let truth = Vector3::new(0.0, 0.0, 500.0);
+        let prior = Estimate {
+            x: Vector6::new(10.0, -5.0, 510.0, 0.0, 0.0, 0.0),
+            p: Matrix6::from_diagonal(&Vector6::new(400.0, 400.0, 400.0, 1.0, 1.0, 1.0)),
+        };
+        let sigma = Matrix3::from_diagonal_element(1e-6);
+        let good: Vec<Bearing> = [(300.0, 0.0), (0.0, 300.0), (-300.0, -200.0)]
+            .iter()
+            .map(|&(x, y)| Bearing::exact(&truth, &Vector3::new(x, y, 0.0)))
+            .collect();
+        let mut with_bad = good.clone();
+        let mut bad = good[0];
+        bad.phi = f64::NAN;
+        with_bad.insert(1, bad);
+        let c = pkf.correct_jointly(&prior, &with_bad, &sigma);
+        assert_eq!(c.accepted, 3);
+        assert_eq!(c.rejected, vec![(1, Rejection::NonFinite)]);
+        assert_eq!(
+            c.estimate,
+            pkf.correct_jointly(&prior, &good, &sigma).estimate
+        );
     }
 }

@@ -12,10 +12,12 @@ use nalgebra::{Matrix3, Matrix6, Vector2, Vector3};
 
 use crate::camera::PinholeCamera;
 use crate::error::PoseError;
-use crate::gate::{check_fix_against_prior, gate_correspondences, PosePrior};
+use crate::gate::{check_fix_against_prior, gate_correspondences_into, PosePrior};
 use crate::p3p::{check_sample, P3pSolver};
 use crate::pose::CameraPose;
-use crate::ransac::{ransac, Estimator, RansacOptions, Sampling, Score};
+use crate::ransac::{
+    ransac_with, Estimator, RansacBuffers, RansacOptions, RansacResult, Sampling, Score,
+};
 use crate::refine::{refine_pose, RefineOptions};
 use crate::score_lanes::{self, projection, LaneData, Scoring, CHUNK};
 use rand::rngs::StdRng;
@@ -120,6 +122,19 @@ pub struct AbsolutePoseEstimator<'a> {
     verified: Cell<usize>,
 }
 
+/// Pixels, world points and the pixels' unit bearings, index for index.
+pub type Observations<'a> = (&'a [Vector2<f64>], &'a [Vector3<f64>], &'a [Vector3<f64>]);
+
+/// The vectors an [`AbsolutePoseEstimator`] fills, handed from one
+/// estimator to the next ([`AbsolutePoseEstimator::with_buffers`]).
+#[derive(Clone, Debug, Default)]
+pub struct EstimatorBuffers {
+    inlier_buffer: Vec<usize>,
+    order: Vec<usize>,
+    lanes64: LaneData<f64>,
+    lanes32: LaneData<f32>,
+}
+
 impl<'a> AbsolutePoseEstimator<'a> {
     /// An estimator over `subset` of the correspondences. `bearings[i]` must be
     /// the unit bearing of `pixels[i]`. `shuffle_seed` fixes the verification order.
@@ -135,24 +150,54 @@ impl<'a> AbsolutePoseEstimator<'a> {
         scoring: Scoring,
         shuffle_seed: u64,
     ) -> Self {
-        let mut order = subset.to_vec();
+        Self::with_buffers(
+            camera,
+            (pixels, points, bearings),
+            subset,
+            threshold_px,
+            solver,
+            scoring,
+            shuffle_seed,
+            EstimatorBuffers::default(),
+        )
+    }
+
+    /// [`AbsolutePoseEstimator::new`] filling `buffers` (given back by
+    /// [`AbsolutePoseEstimator::into_buffers`]) instead of new vectors.
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_buffers(
+        camera: &'a PinholeCamera,
+        (pixels, points, bearings): Observations<'a>,
+        subset: &'a [usize],
+        threshold_px: f64,
+        solver: P3pSolver,
+        scoring: Scoring,
+        shuffle_seed: u64,
+        buffers: EstimatorBuffers,
+    ) -> Self {
+        let EstimatorBuffers {
+            mut inlier_buffer,
+            mut order,
+            mut lanes64,
+            mut lanes32,
+        } = buffers;
+        order.clear();
+        order.extend_from_slice(subset);
         order.shuffle(&mut StdRng::seed_from_u64(shuffle_seed ^ 0x005e_ed0f_0bde));
         let origin = if subset.is_empty() {
             Vector3::zeros()
         } else {
             subset.iter().map(|&i| points[i]).sum::<Vector3<f64>>() / subset.len() as f64
         };
-        let (lanes64, lanes32) = match scoring {
-            Scoring::Scalar => Default::default(),
-            Scoring::F64Lanes => (
-                LaneData::new(pixels, points, &order, &origin),
-                Default::default(),
-            ),
-            Scoring::F32Lanes => (
-                Default::default(),
-                LaneData::new(pixels, points, &order, &origin),
-            ),
-        };
+        lanes64.clear();
+        lanes32.clear();
+        match scoring {
+            Scoring::Scalar => {}
+            Scoring::F64Lanes => lanes64.fill(pixels, points, &order, &origin),
+            Scoring::F32Lanes => lanes32.fill(pixels, points, &order, &origin),
+        }
+        inlier_buffer.clear();
+        inlier_buffer.reserve(subset.len());
         Self {
             camera,
             pixels,
@@ -161,13 +206,23 @@ impl<'a> AbsolutePoseEstimator<'a> {
             subset,
             threshold_sq: threshold_px * threshold_px,
             solver,
-            inlier_buffer: Vec::with_capacity(subset.len()),
+            inlier_buffer,
             scoring,
             order,
             origin,
             lanes64,
             lanes32,
             verified: Cell::new(0),
+        }
+    }
+
+    /// The estimator's vectors, for the next estimator to fill.
+    pub fn into_buffers(self) -> EstimatorBuffers {
+        EstimatorBuffers {
+            inlier_buffer: self.inlier_buffer,
+            order: self.order,
+            lanes64: self.lanes64,
+            lanes32: self.lanes32,
         }
     }
 
@@ -367,87 +422,189 @@ pub fn estimate_pose_ranked(
     options: &PoseOptions,
     prior: Option<&PosePrior>,
 ) -> Result<PoseFix, PoseError> {
-    if !camera.is_valid() {
-        return Err(PoseError::InvalidCamera);
-    }
-    check_options(options)?;
-    if pixels.len() != points.len() {
-        return Err(PoseError::LengthMismatch {
-            pixels: pixels.len(),
-            points: points.len(),
-        });
-    }
-    if let Some(index) = pixels.iter().position(|c| !c.iter().all(|v| v.is_finite())) {
-        return Err(PoseError::NonFinite {
-            index,
-            what: "pixel",
-        });
-    }
-    if let Some(index) = points.iter().position(|r| !r.iter().all(|v| v.is_finite())) {
-        return Err(PoseError::NonFinite {
-            index,
-            what: "world point",
-        });
-    }
-    if pixels.len() < 3 {
-        return Err(PoseError::TooFewCorrespondences {
-            given: pixels.len(),
-        });
+    PoseWorkspace::default().estimate(camera, (pixels, points), quality, options, prior)
+}
+
+/// The vectors [`estimate_pose_ranked`] fills, kept from one call to the
+/// next: a stage that estimates with one workspace, and gives each fix's
+/// inlier list back ([`PoseWorkspace::recycle`]), allocates nothing once
+/// the vectors have grown to its frames (SPRT's history and PROSAC's state
+/// excepted).
+#[derive(Clone, Debug, Default)]
+pub struct PoseWorkspace {
+    subset: Vec<usize>,
+    bearings: Vec<Vector3<f64>>,
+    estimator: EstimatorBuffers,
+    ransac: RansacBuffers<CameraPose>,
+    inliers: Vec<usize>,
+}
+
+impl PoseWorkspace {
+    /// A workspace whose vectors hold `correspondences` from the start, so
+    /// that frames of at most that many never make them grow.
+    pub fn with_capacity(correspondences: usize) -> Self {
+        let n = correspondences;
+        Self {
+            subset: Vec::with_capacity(n),
+            bearings: Vec::with_capacity(n),
+            estimator: EstimatorBuffers {
+                inlier_buffer: Vec::with_capacity(n),
+                order: Vec::with_capacity(n),
+                lanes64: LaneData::with_capacity(n),
+                lanes32: LaneData::with_capacity(n),
+            },
+            ransac: RansacBuffers::with_capacity(3, 4),
+            inliers: Vec::with_capacity(n),
+        }
     }
 
-    if let Some(q) = quality {
-        if q.len() != pixels.len() {
-            return Err(PoseError::QualityLength {
-                quality: q.len(),
+    /// Takes back the inlier list of a fix this workspace made.
+    pub fn recycle(&mut self, fix: PoseFix) {
+        self.inliers = fix.inliers;
+    }
+
+    /// [`estimate_pose_ranked`] in this workspace.
+    pub fn estimate(
+        &mut self,
+        camera: &PinholeCamera,
+        (pixels, points): (&[Vector2<f64>], &[Vector3<f64>]),
+        quality: Option<&[f64]>,
+        options: &PoseOptions,
+        prior: Option<&PosePrior>,
+    ) -> Result<PoseFix, PoseError> {
+        let ws = self;
+        if !camera.is_valid() {
+            return Err(PoseError::InvalidCamera);
+        }
+        check_options(options)?;
+        if pixels.len() != points.len() {
+            return Err(PoseError::LengthMismatch {
                 pixels: pixels.len(),
+                points: points.len(),
             });
         }
-        if let Some(index) = q.iter().position(|v| !v.is_finite()) {
+        if let Some(index) = pixels.iter().position(|c| !c.iter().all(|v| v.is_finite())) {
             return Err(PoseError::NonFinite {
                 index,
-                what: "match quality",
+                what: "pixel",
             });
         }
-    }
+        if let Some(index) = points.iter().position(|r| !r.iter().all(|v| v.is_finite())) {
+            return Err(PoseError::NonFinite {
+                index,
+                what: "world point",
+            });
+        }
+        if pixels.len() < 3 {
+            return Err(PoseError::TooFewCorrespondences {
+                given: pixels.len(),
+            });
+        }
 
-    let mut subset: Vec<usize> = match prior {
-        Some(prior) => {
-            prior.validate()?;
-            let kept = gate_correspondences(camera, prior, pixels, points, options.gate_confidence);
-            if kept.len() < 3 {
-                return Err(PoseError::TooFewAfterGate {
-                    kept: kept.len(),
-                    total: pixels.len(),
+        if let Some(q) = quality {
+            if q.len() != pixels.len() {
+                return Err(PoseError::QualityLength {
+                    quality: q.len(),
+                    pixels: pixels.len(),
                 });
             }
-            kept
+            if let Some(index) = q.iter().position(|v| !v.is_finite()) {
+                return Err(PoseError::NonFinite {
+                    index,
+                    what: "match quality",
+                });
+            }
         }
-        None => (0..pixels.len()).collect(),
-    };
-    let progressive = matches!(options.ransac.sampling, Sampling::Progressive { .. });
-    let mut ransac_options = options.ransac;
-    match quality {
-        // PROSAC draws from the front of the subset: best first (stable, so ties keep input order).
-        Some(q) if progressive => subset.sort_by(|&a, &b| q[a].total_cmp(&q[b])),
-        // Without a ranking there is nothing to progress through.
-        None if progressive => ransac_options.sampling = Sampling::Uniform,
-        _ => {}
-    }
-    let bearings: Vec<Vector3<f64>> = pixels.iter().map(|c| camera.unit_bearing(c)).collect();
 
-    let mut estimator = AbsolutePoseEstimator::new(
-        camera,
-        pixels,
-        points,
-        &bearings,
-        &subset,
-        options.threshold_px,
-        options.solver,
-        options.scoring,
-        options.ransac.seed,
-    );
-    let outcome = ransac(&mut estimator, &ransac_options);
-    let required = options.min_inliers.max(4);
+        let subset = &mut ws.subset;
+        match prior {
+            Some(prior) => {
+                prior.validate()?;
+                gate_correspondences_into(
+                    camera,
+                    prior,
+                    pixels,
+                    points,
+                    options.gate_confidence,
+                    subset,
+                );
+                if subset.len() < 3 {
+                    return Err(PoseError::TooFewAfterGate {
+                        kept: subset.len(),
+                        total: pixels.len(),
+                    });
+                }
+            }
+            None => {
+                subset.clear();
+                subset.extend(0..pixels.len());
+            }
+        }
+        let progressive = matches!(options.ransac.sampling, Sampling::Progressive { .. });
+        let mut ransac_options = options.ransac;
+        match quality {
+            // PROSAC draws from the front of the subset: best first (stable, so ties keep input order).
+            Some(q) if progressive => subset.sort_by(|&a, &b| q[a].total_cmp(&q[b])),
+            // Without a ranking there is nothing to progress through.
+            None if progressive => ransac_options.sampling = Sampling::Uniform,
+            _ => {}
+        }
+        let bearings = &mut ws.bearings;
+        bearings.clear();
+        bearings.extend(pixels.iter().map(|c| camera.unit_bearing(c)));
+
+        let mut estimator = AbsolutePoseEstimator::with_buffers(
+            camera,
+            (pixels, points, bearings),
+            subset,
+            options.threshold_px,
+            options.solver,
+            options.scoring,
+            options.ransac.seed,
+            std::mem::take(&mut ws.estimator),
+        );
+        let outcome = ransac_with(&mut estimator, &ransac_options, &mut ws.ransac);
+        let required = options.min_inliers.max(4);
+        // The vectors go back to the workspace however the estimate ends.
+        let mut inliers = std::mem::take(&mut ws.inliers);
+        let fix = finish(
+            camera,
+            (pixels, points),
+            options,
+            prior,
+            &estimator,
+            &outcome,
+            &mut inliers,
+            required,
+        );
+        ws.estimator = estimator.into_buffers();
+        match fix {
+            Ok(mut fix) => {
+                fix.inliers = inliers;
+                fix.gated_count = ws.subset.len();
+                Ok(fix)
+            }
+            Err(e) => {
+                ws.inliers = inliers;
+                Err(e)
+            }
+        }
+    }
+}
+
+/// The refined fix from RANSAC's best model: its inliers into `inliers`,
+/// and the fix (whose `inliers` and `gated_count` the caller fills).
+#[allow(clippy::too_many_arguments)]
+fn finish(
+    camera: &PinholeCamera,
+    (pixels, points): (&[Vector2<f64>], &[Vector3<f64>]),
+    options: &PoseOptions,
+    prior: Option<&PosePrior>,
+    estimator: &AbsolutePoseEstimator,
+    outcome: &RansacResult<CameraPose>,
+    inliers: &mut Vec<usize>,
+    required: usize,
+) -> Result<PoseFix, PoseError> {
     let Some(best) = outcome.model else {
         if outcome.degenerate_samples == outcome.iterations {
             return Err(PoseError::Degenerate {
@@ -462,19 +619,18 @@ pub fn estimate_pose_ranked(
     };
 
     // Final refinement over the inliers; once more if the inlier set moved.
-    let mut inliers = Vec::new();
-    estimator.inliers(&best, &mut inliers);
+    estimator.inliers(&best, inliers);
     let mut pose = best;
     let mut refinement = None;
     for _ in 0..3 {
         if inliers.len() < 4 {
             break;
         }
-        let r = refine_pose(camera, pixels, points, &inliers, &pose, &options.refine);
+        let r = refine_pose(camera, pixels, points, inliers, &pose, &options.refine);
         pose = r.pose;
         refinement = Some(r);
         let previous = inliers.len();
-        estimator.inliers(&pose, &mut inliers);
+        estimator.inliers(&pose, inliers);
         if inliers.len() == previous {
             break;
         }
@@ -507,11 +663,11 @@ pub fn estimate_pose_ranked(
     Ok(PoseFix {
         pose,
         rms_px: refinement.rms(inliers.len()),
-        inliers,
+        inliers: Vec::new(),
         iterations: outcome.iterations,
         degenerate_samples: outcome.degenerate_samples,
         models_scored: outcome.models_scored,
-        gated_count: subset.len(),
+        gated_count: 0,
         covariance,
         prior_mahalanobis_sq,
     })

@@ -66,30 +66,63 @@ pub struct FixNoise {
 pub fn fix_bearings(
     camera: &PinholeCamera,
     pose: &CameraPose,
-    (pixels, points): (&[nalgebra::Vector2<f64>], &[Vector3<f64>]),
+    correspondences: (&[nalgebra::Vector2<f64>], &[Vector3<f64>]),
     inliers: &[usize],
     max: usize,
     noise: FixNoise,
 ) -> Vec<FixBearing> {
-    let FixNoise {
-        pixel_sigma,
-        attitude_sigma,
-    } = noise;
-    let mut order: Vec<usize> = inliers.to_vec();
-    order.sort_by(|&a, &b| {
-        let angle = |i: usize| (pixels[i].y - camera.cy).atan2(pixels[i].x - camera.cx);
-        angle(a).total_cmp(&angle(b))
-    });
-    let n = order.len().min(max);
-    if n == 0 {
-        return Vec::new();
+    let mut picker = BearingPicker::default();
+    picker.pick(camera, pose, correspondences, inliers, max, noise);
+    picker.bearings
+}
+
+/// [`fix_bearings`] with its vectors kept from one fix to the next.
+#[derive(Clone, Debug, Default)]
+pub struct BearingPicker {
+    /// The inliers by angle about the principal point.
+    order: Vec<usize>,
+    bearings: Vec<FixBearing>,
+}
+
+impl BearingPicker {
+    /// A picker for fixes of at most `inliers` inliers, that never grows.
+    pub fn with_capacity(inliers: usize) -> Self {
+        Self {
+            order: Vec::with_capacity(inliers),
+            bearings: Vec::with_capacity(inliers),
+        }
     }
-    let step = order.len() as f64 / n as f64;
-    let f = camera.fx.min(camera.fy);
-    // Independent pixel part, and the common attitude part counted n times.
-    let sigma = ((pixel_sigma / f).powi(2) + n as f64 * attitude_sigma.powi(2)).sqrt();
-    (0..n)
-        .map(|k| {
+
+    /// [`fix_bearings`] into the picker: the bearings, until the next pick.
+    pub fn pick(
+        &mut self,
+        camera: &PinholeCamera,
+        pose: &CameraPose,
+        (pixels, points): (&[nalgebra::Vector2<f64>], &[Vector3<f64>]),
+        inliers: &[usize],
+        max: usize,
+        noise: FixNoise,
+    ) -> &[FixBearing] {
+        let FixNoise {
+            pixel_sigma,
+            attitude_sigma,
+        } = noise;
+        let (order, out) = (&mut self.order, &mut self.bearings);
+        out.clear();
+        order.clear();
+        order.extend_from_slice(inliers);
+        // By angle, ties in inlier order (as a stable sort, with no scratch buffer).
+        let angle = |i: usize| (pixels[i].y - camera.cy).atan2(pixels[i].x - camera.cx);
+        order.sort_unstable_by(|&a, &b| angle(a).total_cmp(&angle(b)).then(a.cmp(&b)));
+        let n = order.len().min(max);
+        if n == 0 {
+            return out;
+        }
+        let step = order.len() as f64 / n as f64;
+        let f = camera.fx.min(camera.fy);
+        // Independent pixel part, and the common attitude part counted n times.
+        let sigma = ((pixel_sigma / f).powi(2) + n as f64 * attitude_sigma.powi(2)).sqrt();
+        out.extend((0..n).map(|k| {
             let i = order[(k as f64 * step) as usize];
             let c = pixels[i];
             let ray = Vector3::new(
@@ -105,8 +138,9 @@ pub fn fix_bearings(
                 lambda,
                 tan_sigma: tangent_sigmas(&d, sigma),
             }
-        })
-        .collect()
+        }));
+        out
+    }
 }
 
 #[cfg(test)]

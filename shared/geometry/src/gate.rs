@@ -118,15 +118,28 @@ pub fn gate_correspondences(
     points: &[Vector3<f64>],
     confidence: f64,
 ) -> Vec<usize> {
+    let mut kept = Vec::new();
+    gate_correspondences_into(camera, prior, pixels, points, confidence, &mut kept);
+    kept
+}
+
+/// [`gate_correspondences`] into `kept` (cleared first), reusing its capacity.
+pub fn gate_correspondences_into(
+    camera: &PinholeCamera,
+    prior: &PosePrior,
+    pixels: &[Vector2<f64>],
+    points: &[Vector3<f64>],
+    confidence: f64,
+    kept: &mut Vec<usize>,
+) {
     let threshold = lodestar_stats::chi2_quantile(confidence, 2.0);
     let shared = prior.camera_frame_covariance();
-    (0..pixels.len())
-        .filter(|&i| {
-            prior
-                .mahalanobis_with(camera, &shared, &pixels[i], &points[i])
-                .is_some_and(|d2| d2 <= threshold)
-        })
-        .collect()
+    kept.clear();
+    kept.extend((0..pixels.len()).filter(|&i| {
+        prior
+            .mahalanobis_with(camera, &shared, &pixels[i], &points[i])
+            .is_some_and(|d2| d2 <= threshold)
+    }));
 }
 
 /// Rejects a fix whose centre contradicts the prediction at `confidence`.

@@ -37,8 +37,8 @@ pub mod refine;
 pub mod score_lanes;
 pub mod sprt;
 
-pub use absolute_pose::{estimate_pose, estimate_pose_ranked, PoseFix, PoseOptions};
-pub use bearings::{fix_bearings, tangent_sigmas, FixBearing, FixNoise};
+pub use absolute_pose::{estimate_pose, estimate_pose_ranked, PoseFix, PoseOptions, PoseWorkspace};
+pub use bearings::{fix_bearings, tangent_sigmas, BearingPicker, FixBearing, FixNoise};
 pub use camera::{azimuth_elevation, PinholeCamera};
 pub use crb::{centre_bound, CentreBound};
 pub use error::PoseError;

@@ -196,8 +196,46 @@ enum Sampler {
     },
 }
 
+/// The sample and model buffers of [`ransac_with`], kept between calls so
+/// that a warm loop allocates nothing for them.
+#[derive(Clone, Debug)]
+pub struct RansacBuffers<M> {
+    sample: Vec<usize>,
+    models: Vec<M>,
+}
+
+impl<M> RansacBuffers<M> {
+    /// Buffers for samples of `sample_size` points that give at most
+    /// `models` models each.
+    pub fn with_capacity(sample_size: usize, models: usize) -> Self {
+        Self {
+            sample: Vec::with_capacity(sample_size),
+            models: Vec::with_capacity(models),
+        }
+    }
+}
+
+impl<M> Default for RansacBuffers<M> {
+    fn default() -> Self {
+        Self {
+            sample: Vec::new(),
+            models: Vec::new(),
+        }
+    }
+}
+
 /// Runs RANSAC over `estimator`.
 pub fn ransac<E: Estimator>(estimator: &mut E, options: &RansacOptions) -> RansacResult<E::Model> {
+    ransac_with(estimator, options, &mut RansacBuffers::default())
+}
+
+/// [`ransac`] with its sample and model buffers given (and kept for the
+/// next call). SPRT's history and PROSAC's state are still made per call.
+pub fn ransac_with<E: Estimator>(
+    estimator: &mut E,
+    options: &RansacOptions,
+    buffers: &mut RansacBuffers<E::Model>,
+) -> RansacResult<E::Model> {
     let n = estimator.num_data();
     let s = E::SAMPLE_SIZE;
     let mut result = RansacResult {
@@ -212,8 +250,9 @@ pub fn ransac<E: Estimator>(estimator: &mut E, options: &RansacOptions) -> Ransa
         return result;
     }
     let mut rng = StdRng::seed_from_u64(options.seed);
-    let mut sample = vec![0usize; s];
-    let mut models = Vec::new();
+    let RansacBuffers { sample, models } = buffers;
+    sample.clear();
+    sample.resize(s, 0);
     let mut required = options.max_iterations;
     let mut sprt = options.sprt.map(Sprt::new);
     let mut sampler = match options.sampling {
@@ -254,19 +293,19 @@ pub fn ransac<E: Estimator>(estimator: &mut E, options: &RansacOptions) -> Ransa
         }
         result.iterations += 1;
         match &mut sampler {
-            Sampler::Uniform => draw_distinct(&mut rng, n, &mut sample),
-            Sampler::Progressive { sampler, .. } => sampler.draw(&mut rng, &mut sample),
+            Sampler::Uniform => draw_distinct(&mut rng, n, sample),
+            Sampler::Progressive { sampler, .. } => sampler.draw(&mut rng, sample),
         }
-        if estimator.is_degenerate(&sample) {
+        if estimator.is_degenerate(sample) {
             result.degenerate_samples += 1;
             continue;
         }
-        estimator.generate_models(&sample, &mut models);
+        estimator.generate_models(sample, models);
         if let Some(sprt) = &mut sprt {
             sprt.sample_verified(models.len());
         }
         let mut improved = false;
-        for model in &models {
+        for model in models.iter() {
             result.models_scored += 1;
             let score = match &mut sprt {
                 None => Some(estimator.score(model, &result.score)),

@@ -99,13 +99,57 @@ impl<T: Lane> LaneData<T> {
         order: &[usize],
         origin: &Vector3<f64>,
     ) -> Self {
-        let pick = |f: &dyn Fn(usize) -> f64| order.iter().map(|&i| T::from_f64(f(i))).collect();
+        let mut lanes = Self {
+            x: Vec::new(),
+            y: Vec::new(),
+            z: Vec::new(),
+            u: Vec::new(),
+            v: Vec::new(),
+        };
+        lanes.fill(pixels, points, order, origin);
+        lanes
+    }
+
+    /// [`LaneData::new`] into these lanes, reusing their capacity.
+    pub fn fill(
+        &mut self,
+        pixels: &[Vector2<f64>],
+        points: &[Vector3<f64>],
+        order: &[usize],
+        origin: &Vector3<f64>,
+    ) {
+        let pick = |lane: &mut Vec<T>, f: &dyn Fn(usize) -> f64| {
+            lane.clear();
+            lane.extend(order.iter().map(|&i| T::from_f64(f(i))));
+        };
+        pick(&mut self.x, &|i| points[i].x - origin.x);
+        pick(&mut self.y, &|i| points[i].y - origin.y);
+        pick(&mut self.z, &|i| points[i].z - origin.z);
+        pick(&mut self.u, &|i| pixels[i].x);
+        pick(&mut self.v, &|i| pixels[i].y);
+    }
+
+    /// Lanes holding `n` correspondences without growing.
+    pub fn with_capacity(n: usize) -> Self {
         Self {
-            x: pick(&|i| points[i].x - origin.x),
-            y: pick(&|i| points[i].y - origin.y),
-            z: pick(&|i| points[i].z - origin.z),
-            u: pick(&|i| pixels[i].x),
-            v: pick(&|i| pixels[i].y),
+            x: Vec::with_capacity(n),
+            y: Vec::with_capacity(n),
+            z: Vec::with_capacity(n),
+            u: Vec::with_capacity(n),
+            v: Vec::with_capacity(n),
+        }
+    }
+
+    /// No correspondences (the capacity is kept).
+    pub fn clear(&mut self) {
+        for lane in [
+            &mut self.x,
+            &mut self.y,
+            &mut self.z,
+            &mut self.u,
+            &mut self.v,
+        ] {
+            lane.clear();
         }
     }
 

@@ -59,11 +59,16 @@ impl Similarity {
     }
 
     /// Least squares over `pairs` (each `(q, p)`): linear in `(a, t)`.
-    fn least_squares(centre: Vector2<f64>, pairs: &[Pair]) -> Option<Self> {
+    /// The pairs are walked three times (an iterator that can be cloned,
+    /// so the inliers need no vector of their own).
+    fn least_squares<'p>(
+        centre: Vector2<f64>,
+        pairs: impl Iterator<Item = &'p Pair> + Clone,
+    ) -> Option<Self> {
         // Centre both point sets on their means: then a = Σ conj(dq) dp / Σ |dq|².
-        let n = pairs.len() as f64;
-        let mq = pairs.iter().map(|(q, _)| q - centre).sum::<Vector2<f64>>() / n;
-        let mp = pairs.iter().map(|(_, p)| p - centre).sum::<Vector2<f64>>() / n;
+        let n = pairs.clone().count() as f64;
+        let mq = pairs.clone().map(|(q, _)| q - centre).sum::<Vector2<f64>>() / n;
+        let mp = pairs.clone().map(|(_, p)| p - centre).sum::<Vector2<f64>>() / n;
         let (mut num, mut den) = (Vector2::zeros(), 0.0);
         for (q, p) in pairs {
             let (dq, dp) = (q - centre - mq, p - centre - mp);
@@ -146,28 +151,27 @@ pub fn align(
     let (_, mut s) = best?;
     // Two rounds of least squares on the inliers of the last estimate.
     for _ in 0..2 {
-        let inliers: Vec<Pair> = pairs
+        let current = s;
+        let inliers = pairs
             .iter()
-            .copied()
-            .filter(|(q, p)| (s.apply(q) - p).norm_squared() <= t2)
-            .collect();
-        if inliers.len() < min_inliers.max(3) {
+            .filter(move |(q, p)| (current.apply(q) - p).norm_squared() <= t2);
+        if inliers.clone().count() < min_inliers.max(3) {
             return None;
         }
-        s = Similarity::least_squares(centre, &inliers)?;
+        s = Similarity::least_squares(centre, inliers)?;
     }
-    let residuals: Vec<f64> = pairs
+    let (inliers, sum_sq) = pairs
         .iter()
         .map(|(q, p)| (s.apply(q) - p).norm_squared())
         .filter(|&r2| r2 <= t2)
-        .collect();
-    if residuals.len() < min_inliers {
+        .fold((0usize, 0.0), |(n, sum), r2| (n + 1, sum + r2));
+    if inliers < min_inliers {
         return None;
     }
-    let rms_px = (residuals.iter().sum::<f64>() / residuals.len() as f64).sqrt();
+    let rms_px = (sum_sq / inliers as f64).sqrt();
     Some(Alignment {
         similarity: s,
-        inliers: residuals.len(),
+        inliers,
         rms_px,
     })
 }

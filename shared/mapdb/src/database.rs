@@ -250,12 +250,20 @@ impl MapDatabase {
 
     /// Indices of the landmarks inside `area` (whole cells are scanned, then filtered).
     pub fn candidates(&self, area: &Area) -> Vec<usize> {
+        let mut out = Vec::new();
+        self.candidates_into(area, &mut out);
+        out
+    }
+
+    /// [`MapDatabase::candidates`] into `out` (cleared first), reusing its capacity.
+    pub fn candidates_into(&self, area: &Area, out: &mut Vec<usize>) {
+        out.clear();
         let (nx, ny) = self.grid_size;
         let cell = |v: f64, o: f64, n: u32| {
             (((v - o) / self.cell_size).floor().max(0.0) as u32).min(n - 1)
         };
         if self.landmarks.is_empty() {
-            return Vec::new();
+            return;
         }
         let (cx0, cx1) = (
             cell(area.x0, self.grid_origin.0, nx),
@@ -265,7 +273,6 @@ impl MapDatabase {
             cell(area.y0, self.grid_origin.1, ny),
             cell(area.y1, self.grid_origin.1, ny),
         );
-        let mut out = Vec::new();
         for cy in cy0..=cy1 {
             for cx in cx0..=cx1 {
                 let c = (cy * nx + cx) as usize;
@@ -277,7 +284,6 @@ impl MapDatabase {
                 }
             }
         }
-        out
     }
 
     /// The descriptors of `indices` as an OpenCV matrix, one row each.

@@ -38,7 +38,7 @@ pub use file::MapFileError;
 pub use matching::{
     footprint, frame_correspondences, guided_radius, match_frame, match_frame_guided,
     match_frame_guided_counted, pixels_and_points, Correspondence, FrameMatchOptions, FrameMatches,
-    MatchFunnel,
+    GuidedMatcher, MatchFunnel,
 };
 
 use lodestar_world::World;

@@ -248,94 +248,185 @@ pub fn match_frame_guided_counted(
     heights: (f64, f64),
     options: &FrameMatchOptions,
 ) -> Result<(Vec<Correspondence>, MatchFunnel), FeatureError> {
-    if features.family != map.family() {
-        return Err(FeatureError::FamilyMismatch {
-            query: features.family,
-            train: map.family(),
-        });
+    let mut matcher = GuidedMatcher::default();
+    let (found, funnel) =
+        matcher.match_frame(map, features, camera, size, prior, heights, options)?;
+    Ok((found.to_vec(), funnel))
+}
+
+/// Guided matching ([`match_frame_guided_counted`]) with its buffers kept
+/// from frame to frame: once they have grown to a flight's frames, matching
+/// allocates nothing. The features stage keeps one.
+#[derive(Default)]
+pub struct GuidedMatcher {
+    /// Landmarks of the footprint.
+    candidates: Vec<usize>,
+    /// Landmarks projected into the predicted image, with their pixels.
+    predicted: Vec<(usize, Vector2<f64>)>,
+    /// The predicted pixels moved by the coarse alignment.
+    moved: Vec<(usize, Vector2<f64>)>,
+    descriptors: DescriptorBuffers,
+    /// Feature indices: all of them, the strongest first, those not yet scanned.
+    all: Vec<usize>,
+    strongest: Vec<usize>,
+    rest: Vec<usize>,
+    wide: Buckets,
+    fine: Buckets,
+    scan: Scan,
+    fine_scan: Scan,
+    found: Vec<BestMatch>,
+    pairs: Vec<Pair>,
+    correspondences: Vec<Correspondence>,
+}
+
+impl GuidedMatcher {
+    /// A matcher whose buffers hold, from the start, frames of `features`
+    /// features of `size` pixels against at most `landmarks` predicted
+    /// landmarks (the map's count bounds them), so those never make them
+    /// grow. SIFT's float descriptors still grow on first use.
+    pub fn with_capacity(features: usize, landmarks: usize, size: (usize, usize)) -> Self {
+        let vec = Vec::with_capacity;
+        Self {
+            candidates: vec(landmarks),
+            predicted: Vec::with_capacity(landmarks),
+            moved: Vec::with_capacity(landmarks),
+            descriptors: DescriptorBuffers {
+                floats: Vec::new(),
+                landmarks: vec(landmarks),
+            },
+            all: vec(features),
+            strongest: vec(features),
+            rest: vec(features),
+            wide: Buckets::with_capacity(landmarks, size),
+            fine: Buckets::with_capacity(landmarks, size),
+            scan: Scan::with_capacity(features, landmarks),
+            fine_scan: Scan::with_capacity(features, landmarks),
+            found: Vec::with_capacity(features),
+            pairs: Vec::with_capacity(features),
+            correspondences: Vec::with_capacity(features),
+        }
     }
-    let Some(area) = footprint(camera, size, Some(prior), heights) else {
-        let all = match_frame(map, features, None, options)?;
-        let funnel = MatchFunnel {
-            predicted_landmarks: map.landmarks.len(),
-            with_candidates: features.len(),
-            ratio_passed: all.len(),
-            mutual_passed: all.len(),
+
+    /// The frame's correspondences and its match funnel; the
+    /// correspondences live in the matcher until the next frame.
+    #[allow(clippy::too_many_arguments)]
+    pub fn match_frame(
+        &mut self,
+        map: &MapDatabase,
+        features: &Features,
+        camera: &PinholeCamera,
+        size: (usize, usize),
+        prior: &PosePrior,
+        heights: (f64, f64),
+        options: &FrameMatchOptions,
+    ) -> Result<(&[Correspondence], MatchFunnel), FeatureError> {
+        if features.family != map.family() {
+            return Err(FeatureError::FamilyMismatch {
+                query: features.family,
+                train: map.family(),
+            });
+        }
+        let Some(area) = footprint(camera, size, Some(prior), heights) else {
+            // The whole map, by brute force (a horizon in view: not a flight's steady state).
+            self.correspondences = match_frame(map, features, None, options)?;
+            let n = self.correspondences.len();
+            let funnel = MatchFunnel {
+                predicted_landmarks: map.landmarks.len(),
+                with_candidates: features.len(),
+                ratio_passed: n,
+                mutual_passed: n,
+                ..MatchFunnel::default()
+            };
+            return Ok((&self.correspondences, funnel));
+        };
+        let radius = guided_radius(camera, prior, heights.1, KEYPOINT_SLACK_PX);
+        let (w, h) = (size.0 as f64, size.1 as f64);
+        map.candidates_into(&area, &mut self.candidates);
+        let predicted = &mut self.predicted;
+        predicted.clear();
+        for &i in &self.candidates {
+            if let Some(c) = camera.project(&prior.pose, &map.landmarks[i].position) {
+                if c.x > -radius && c.y > -radius && c.x < w + radius && c.y < h + radius {
+                    predicted.push((i, c));
+                }
+            }
+        }
+        let predicted = &self.predicted;
+        let descriptors = Descriptors::new(map, features, predicted, &mut self.descriptors)?;
+        self.all.clear();
+        self.all.extend(0..features.len());
+        let all = &self.all;
+        let wide = &mut self.wide;
+        wide.build(predicted, size, radius, options.distinct_px);
+        let scan = &mut self.scan;
+        scan.reset(features.len(), predicted.len());
+        let batch = options.coarse_features;
+        let mut aligned = None;
+        if batch > 0 && features.len() > batch {
+            // The strongest features first, by detector response, a batch at a
+            // time until enough have matched to align the prediction; ties in
+            // index order (as a stable sort leaves them, without its buffer).
+            let strongest = &mut self.strongest;
+            strongest.clear();
+            strongest.extend_from_slice(all);
+            strongest.sort_unstable_by(|&a, &b| {
+                features.responses[b]
+                    .total_cmp(&features.responses[a])
+                    .then(a.cmp(&b))
+            });
+            let centre = Vector2::new(camera.cx, camera.cy);
+            for chunk in strongest.chunks(batch) {
+                wide.scan(predicted, features, chunk, &descriptors, scan);
+                scan.matches(options, &mut self.found);
+                if self.found.len() < COARSE_PAIRS && scan.scanned < features.len() {
+                    continue;
+                }
+                self.pairs.clear();
+                self.pairs.extend(
+                    self.found
+                        .iter()
+                        .map(|m| (predicted[m.k].1, features.points[m.feature])),
+                );
+                aligned = align(centre, &self.pairs, ALIGN_THRESHOLD_PX, ALIGN_MIN_INLIERS);
+                if aligned.is_some() {
+                    break;
+                }
+            }
+        }
+        let mut funnel = MatchFunnel {
+            predicted_landmarks: predicted.len(),
+            radius_px: radius,
+            aligned: aligned.is_some(),
             ..MatchFunnel::default()
         };
-        return Ok((all, funnel));
-    };
-    let radius = guided_radius(camera, prior, heights.1, KEYPOINT_SLACK_PX);
-    let (w, h) = (size.0 as f64, size.1 as f64);
-    let mut predicted: Vec<(usize, Vector2<f64>)> = Vec::new();
-    for i in map.candidates(&area) {
-        if let Some(c) = camera.project(&prior.pose, &map.landmarks[i].position) {
-            if c.x > -radius && c.y > -radius && c.x < w + radius && c.y < h + radius {
-                predicted.push((i, c));
+        let (counts, matched_to) = match aligned {
+            Some(a) => {
+                let moved = &mut self.moved;
+                moved.clear();
+                moved.extend(predicted.iter().map(|&(i, c)| (i, a.similarity.apply(&c))));
+                let fine_radius = (3.0 * a.rms_px).max(ALIGN_THRESHOLD_PX) + KEYPOINT_SLACK_PX;
+                funnel.radius_px = fine_radius.min(radius);
+                let fine = &mut self.fine;
+                fine.build(moved, size, funnel.radius_px, options.distinct_px);
+                let fine_scan = &mut self.fine_scan;
+                fine_scan.reset(features.len(), moved.len());
+                fine.scan(moved, features, all, &descriptors, fine_scan);
+                (fine_scan.matches(options, &mut self.found), &self.moved)
             }
-        }
-    }
-    let descriptors = Descriptors::new(map, features, &predicted)?;
-    let all: Vec<usize> = (0..features.len()).collect();
-    let wide = Buckets::new(&predicted, size, radius, options.distinct_px);
-    let mut scan = Scan::new(features.len(), predicted.len());
-    let batch = options.coarse_features;
-    let mut aligned = None;
-    if batch > 0 && features.len() > batch {
-        // The strongest features first, by detector response, a batch at a
-        // time until enough have matched to align the prediction.
-        let mut strongest = all.clone();
-        strongest.sort_by(|&a, &b| features.responses[b].total_cmp(&features.responses[a]));
-        let centre = Vector2::new(camera.cx, camera.cy);
-        for chunk in strongest.chunks(batch) {
-            wide.scan(features, chunk, &descriptors, &mut scan);
-            let (found, _) = scan.matches(options);
-            if found.len() < COARSE_PAIRS && scan.scanned < features.len() {
-                continue;
+            None => {
+                // Unaligned: every feature in the prior's window (those not yet scanned).
+                self.rest.clear();
+                self.rest
+                    .extend(all.iter().copied().filter(|&f| !scan.seen[f]));
+                wide.scan(predicted, features, &self.rest, &descriptors, scan);
+                (scan.matches(options, &mut self.found), &self.predicted)
             }
-            let pairs: Vec<Pair> = found
-                .iter()
-                .map(|m| (predicted[m.k].1, features.points[m.feature]))
-                .collect();
-            aligned = align(centre, &pairs, ALIGN_THRESHOLD_PX, ALIGN_MIN_INLIERS);
-            if aligned.is_some() {
-                break;
-            }
-        }
-    }
-    let mut funnel = MatchFunnel {
-        predicted_landmarks: predicted.len(),
-        radius_px: radius,
-        aligned: aligned.is_some(),
-        ..MatchFunnel::default()
-    };
-    let (found, counts) = match aligned {
-        Some(a) => {
-            let moved: Vec<(usize, Vector2<f64>)> = predicted
-                .iter()
-                .map(|&(i, c)| (i, a.similarity.apply(&c)))
-                .collect();
-            let fine_radius = (3.0 * a.rms_px).max(ALIGN_THRESHOLD_PX) + KEYPOINT_SLACK_PX;
-            funnel.radius_px = fine_radius.min(radius);
-            let fine = Buckets::new(&moved, size, funnel.radius_px, options.distinct_px);
-            let mut scan = Scan::new(features.len(), moved.len());
-            fine.scan(features, &all, &descriptors, &mut scan);
-            scan.matches(options)
-        }
-        None => {
-            // Unaligned: every feature in the prior's window (those not yet scanned).
-            let rest: Vec<usize> = all.iter().copied().filter(|&f| !scan.seen[f]).collect();
-            wide.scan(features, &rest, &descriptors, &mut scan);
-            scan.matches(options)
-        }
-    };
-    (funnel.with_candidates, funnel.ratio_passed) = counts;
-    funnel.mutual_passed = found.len();
-    let landmark_of = |k: usize| predicted[k].0;
-    let found = found
-        .into_iter()
-        .map(|m| {
-            let index = landmark_of(m.k);
+        };
+        (funnel.with_candidates, funnel.ratio_passed) = counts;
+        funnel.mutual_passed = self.found.len();
+        self.correspondences.clear();
+        self.correspondences.extend(self.found.iter().map(|m| {
+            let index = matched_to[m.k].0;
             Correspondence {
                 pixel: features.points[m.feature],
                 landmark: map.landmarks[index].position,
@@ -347,9 +438,9 @@ pub fn match_frame_guided_counted(
                     0.0
                 },
             }
-        })
-        .collect();
-    Ok((found, funnel))
+        }));
+        Ok((&self.correspondences, funnel))
+    }
 }
 
 /// Slack for keypoint localisation added to every search radius, px.
@@ -363,15 +454,24 @@ pub const COARSE_FEATURES: usize = 150;
 /// Coarse matches wanted before an alignment is tried (twice the inliers it needs).
 const COARSE_PAIRS: usize = 2 * ALIGN_MIN_INLIERS;
 
+/// What [`Descriptors`] keeps between frames.
+#[derive(Default)]
+struct DescriptorBuffers {
+    /// SIFT: floats of the predicted landmarks (row k for predicted[k]).
+    floats: Vec<f32>,
+    /// The map index of each predicted landmark.
+    landmarks: Vec<usize>,
+}
+
 /// The descriptors of the frame and of the predicted landmarks, and their distance.
 struct Descriptors<'a> {
     map: &'a MapDatabase,
     bytes: usize,
     frame_bytes: &'a [u8],
     /// SIFT: floats of the frame, and of the predicted landmarks (row k for predicted[k]).
-    floats: Option<(&'a [f32], Vec<f32>)>,
+    floats: Option<(&'a [f32], &'a [f32])>,
     /// The map index of each predicted landmark.
-    landmarks: Vec<usize>,
+    landmarks: &'a [usize],
 }
 
 impl<'a> Descriptors<'a> {
@@ -379,19 +479,31 @@ impl<'a> Descriptors<'a> {
         map: &'a MapDatabase,
         features: &'a Features,
         predicted: &[(usize, Vector2<f64>)],
+        buffers: &'a mut DescriptorBuffers,
     ) -> Result<Self, FeatureError> {
         let bytes = map.family().bytes();
+        buffers.landmarks.clear();
+        buffers.landmarks.extend(predicted.iter().map(|&(i, _)| i));
         // SIFT descriptors as floats, converted only for the predicted
         // landmarks, not for the whole map on every frame.
-        let floats = if map.family() == DescriptorFamily::Sift {
-            let landmarks = predicted
-                .iter()
-                .flat_map(|&(landmark, _)| {
-                    map.descriptors[landmark * bytes..(landmark + 1) * bytes].chunks_exact(4)
-                })
-                .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
-                .collect();
-            Some((features.descriptors.data_typed::<f32>()?, landmarks))
+        let sift = map.family() == DescriptorFamily::Sift;
+        if sift {
+            buffers.floats.clear();
+            buffers.floats.extend(
+                predicted
+                    .iter()
+                    .flat_map(|&(landmark, _)| {
+                        map.descriptors[landmark * bytes..(landmark + 1) * bytes].chunks_exact(4)
+                    })
+                    .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))),
+            );
+        }
+        let buffers: &'a DescriptorBuffers = buffers;
+        let floats = if sift {
+            Some((
+                features.descriptors.data_typed::<f32>()?,
+                buffers.floats.as_slice(),
+            ))
         } else {
             None
         };
@@ -400,7 +512,7 @@ impl<'a> Descriptors<'a> {
             bytes,
             frame_bytes: features.descriptors.data_bytes()?,
             floats,
-            landmarks: predicted.iter().map(|&(i, _)| i).collect(),
+            landmarks: &buffers.landmarks,
         })
     }
 
@@ -424,9 +536,10 @@ impl<'a> Descriptors<'a> {
 }
 
 /// Predicted landmark pixels bucketed in square cells of the search radius:
-/// a feature's candidates are in its own cell and the eight around it.
-struct Buckets<'a> {
-    points: &'a [(usize, Vector2<f64>)],
+/// a feature's candidates are in its own cell and the eight around it. The
+/// points themselves are passed to each call ([`Buckets::build`]'s).
+#[derive(Default)]
+struct Buckets {
     radius: f64,
     /// [`FrameMatchOptions::distinct_px`], squared.
     distinct_sq: f64,
@@ -435,8 +548,11 @@ struct Buckets<'a> {
     rows: usize,
     /// Where each cell's members start in `members` (one more than cells).
     starts: Vec<usize>,
-    /// Indices into `points`, cell by cell.
+    /// Indices into the points, cell by cell.
     members: Vec<usize>,
+    /// Each point's cell, and the next free place of each cell, while building.
+    cells: Vec<Option<usize>>,
+    fill: Vec<usize>,
 }
 
 /// A feature's best landmark `k`, its distance `d1` and the second best `d2`.
@@ -447,42 +563,56 @@ struct BestMatch {
     d2: f32,
 }
 
-impl<'a> Buckets<'a> {
-    fn new(
-        points: &'a [(usize, Vector2<f64>)],
+impl Buckets {
+    /// Room for `points` points in an image of `size`, at the smallest
+    /// cell ([`KEYPOINT_SLACK_PX`]) a radius of the slack at least gives.
+    fn with_capacity(points: usize, size: (usize, usize)) -> Self {
+        let cells_along = |n: usize| (n as f64 / KEYPOINT_SLACK_PX).ceil() as usize + 4;
+        let cells = cells_along(size.0) * cells_along(size.1);
+        Self {
+            starts: Vec::with_capacity(cells + 1),
+            members: Vec::with_capacity(points),
+            cells: Vec::with_capacity(points),
+            fill: Vec::with_capacity(cells + 1),
+            ..Self::default()
+        }
+    }
+
+    /// Buckets `points` for a search of `radius` in an image of `size`.
+    fn build(
+        &mut self,
+        points: &[(usize, Vector2<f64>)],
         size: (usize, usize),
         radius: f64,
         distinct_px: f64,
-    ) -> Self {
+    ) {
         let cell = radius.max(KEYPOINT_SLACK_PX);
         let (w, h) = (size.0 as f64, size.1 as f64);
-        let columns = ((w + 2.0 * radius) / cell).ceil() as usize + 1;
-        let rows = ((h + 2.0 * radius) / cell).ceil() as usize + 1;
-        let mut b = Self {
-            points,
-            radius,
-            distinct_sq: distinct_px * distinct_px,
-            cell,
-            columns,
-            rows,
-            starts: vec![0; columns * rows + 1],
-            members: vec![0; points.len()],
-        };
-        let cells: Vec<Option<usize>> = points.iter().map(|(_, c)| b.index(c)).collect();
+        self.columns = ((w + 2.0 * radius) / cell).ceil() as usize + 1;
+        self.rows = ((h + 2.0 * radius) / cell).ceil() as usize + 1;
+        (self.radius, self.distinct_sq, self.cell) = (radius, distinct_px * distinct_px, cell);
+        self.starts.clear();
+        self.starts.resize(self.columns * self.rows + 1, 0);
+        self.members.clear();
+        self.members.resize(points.len(), 0);
+        let mut cells = std::mem::take(&mut self.cells);
+        cells.clear();
+        cells.extend(points.iter().map(|(_, c)| self.index(c)));
         for c in cells.iter().flatten() {
-            b.starts[c + 1] += 1;
+            self.starts[c + 1] += 1;
         }
-        for k in 1..b.starts.len() {
-            b.starts[k] += b.starts[k - 1];
+        for k in 1..self.starts.len() {
+            self.starts[k] += self.starts[k - 1];
         }
-        let mut fill = b.starts.clone();
+        self.fill.clear();
+        self.fill.extend_from_slice(&self.starts);
         for (k, c) in cells.iter().enumerate() {
             if let Some(c) = c {
-                b.members[fill[*c]] = k;
-                fill[*c] += 1;
+                self.members[self.fill[*c]] = k;
+                self.fill[*c] += 1;
             }
         }
-        b
+        self.cells = cells;
     }
 
     /// The cell of pixel `p`, as (column, row); may lie outside the grid.
@@ -502,16 +632,17 @@ impl<'a> Buckets<'a> {
     /// Whether predicted landmarks `a` and `b` are one ground point for the
     /// ratio test (never with `distinct_px` 0; `usize::MAX` is no landmark).
     #[inline]
-    fn same_place(&self, a: usize, b: usize) -> bool {
+    fn same_place(&self, points: &[(usize, Vector2<f64>)], a: usize, b: usize) -> bool {
         a != usize::MAX
             && b != usize::MAX
-            && (self.points[a].1 - self.points[b].1).norm_squared() < self.distinct_sq
+            && (points[a].1 - points[b].1).norm_squared() < self.distinct_sq
     }
 
     /// Compares each of the features `which` with the predicted landmarks
-    /// within the radius of it, into `scan`.
+    /// (`points`, as built) within the radius of it, into `scan`.
     fn scan(
         &self,
+        points: &[(usize, Vector2<f64>)],
         features: &Features,
         which: &[usize],
         descriptors: &Descriptors,
@@ -528,21 +659,21 @@ impl<'a> Buckets<'a> {
                 for xx in (cx - 1).max(0)..=(cx + 1).min(self.columns as isize - 1) {
                     let c = yy as usize * self.columns + xx as usize;
                     for &k in &self.members[self.starts[c]..self.starts[c + 1]] {
-                        if (self.points[k].1 - p).norm_squared() > r2 {
+                        if (points[k].1 - p).norm_squared() > r2 {
                             continue;
                         }
                         let d = descriptors.distance(fi, k);
                         if d < d1 {
                             // The old best stays in the running only as another place;
                             // a runner-up at the new best's place drops out.
-                            if !self.same_place(k, k1) {
+                            if !self.same_place(points, k, k1) {
                                 (d2, k2) = (d1, k1);
                             }
-                            if self.same_place(k, k2) {
+                            if self.same_place(points, k, k2) {
                                 (d2, k2) = (f32::INFINITY, usize::MAX);
                             }
                             (d1, k1) = (d, k);
-                        } else if d < d2 && !self.same_place(k, k1) {
+                        } else if d < d2 && !self.same_place(points, k, k1) {
                             (d2, k2) = (d, k);
                         }
                         if d < scan.best_feature_of[k].0 {
@@ -560,6 +691,7 @@ impl<'a> Buckets<'a> {
 
 /// What a guided search has found so far: per feature its best and second
 /// best distance and best landmark, per landmark its best feature.
+#[derive(Default)]
 struct Scan {
     per_feature: Vec<(f32, f32, usize)>,
     best_feature_of: Vec<(f32, usize)>,
@@ -569,47 +701,63 @@ struct Scan {
 }
 
 impl Scan {
-    fn new(features: usize, landmarks: usize) -> Self {
+    /// Room for `features` features and `landmarks` landmarks.
+    fn with_capacity(features: usize, landmarks: usize) -> Self {
         Self {
-            per_feature: vec![(f32::INFINITY, f32::INFINITY, usize::MAX); features],
-            best_feature_of: vec![(f32::INFINITY, usize::MAX); landmarks],
-            seen: vec![false; features],
+            per_feature: Vec::with_capacity(features),
+            best_feature_of: Vec::with_capacity(landmarks),
+            seen: Vec::with_capacity(features),
             scanned: 0,
         }
     }
 
+    /// Nothing found yet, for `features` features and `landmarks` landmarks.
+    fn reset(&mut self, features: usize, landmarks: usize) {
+        self.per_feature.clear();
+        self.per_feature
+            .resize(features, (f32::INFINITY, f32::INFINITY, usize::MAX));
+        self.best_feature_of.clear();
+        self.best_feature_of
+            .resize(landmarks, (f32::INFINITY, usize::MAX));
+        self.seen.clear();
+        self.seen.resize(features, false);
+        self.scanned = 0;
+    }
+
     /// Of the features scanned, those whose nearest landmark passes the
     /// ratio test and (with `mutual`) has them as its own nearest of those
-    /// scanned, in feature order; and how many had a candidate and how many
-    /// of those passed the ratio test.
-    fn matches(&self, options: &FrameMatchOptions) -> (Vec<BestMatch>, (usize, usize)) {
+    /// scanned, in feature order, into `found`; and how many had a candidate
+    /// and how many of those passed the ratio test.
+    fn matches(&self, options: &FrameMatchOptions, found: &mut Vec<BestMatch>) -> (usize, usize) {
         let ratio = options.descriptors.ratio;
         let (mut with_candidates, mut ratio_passed) = (0, 0);
-        let found = (0..self.per_feature.len())
-            .filter(|&fi| self.seen[fi])
-            .filter_map(|fi| {
-                let (d1, d2, k) = self.per_feature[fi];
-                if k == usize::MAX {
-                    return None;
-                }
-                with_candidates += 1;
-                // d1 >= ratio * d2 fails the ratio test (an infinite d2, a lone candidate, passes).
-                if d1 >= ratio * d2 {
-                    return None;
-                }
-                ratio_passed += 1;
-                if options.descriptors.mutual && self.best_feature_of[k].1 != fi {
-                    return None;
-                }
-                Some(BestMatch {
-                    feature: fi,
-                    k,
-                    d1,
-                    d2,
-                })
-            })
-            .collect();
-        (found, (with_candidates, ratio_passed))
+        found.clear();
+        found.extend(
+            (0..self.per_feature.len())
+                .filter(|&fi| self.seen[fi])
+                .filter_map(|fi| {
+                    let (d1, d2, k) = self.per_feature[fi];
+                    if k == usize::MAX {
+                        return None;
+                    }
+                    with_candidates += 1;
+                    // d1 >= ratio * d2 fails the ratio test (an infinite d2, a lone candidate, passes).
+                    if d1 >= ratio * d2 {
+                        return None;
+                    }
+                    ratio_passed += 1;
+                    if options.descriptors.mutual && self.best_feature_of[k].1 != fi {
+                        return None;
+                    }
+                    Some(BestMatch {
+                        feature: fi,
+                        k,
+                        d1,
+                        d2,
+                    })
+                }),
+        );
+        (with_candidates, ratio_passed)
     }
 }
 

@@ -35,10 +35,12 @@
 //! point and the pixel that renders it agree.
 #![deny(missing_docs)]
 
+mod bands;
 pub mod bounds;
 pub mod cell;
 pub mod packet;
 
+use bands::BandPool;
 use bounds::{BoundPyramid, BLOCK};
 use cell::CellPoint;
 use lodestar_geometry::{CameraPose, PinholeCamera};
@@ -103,10 +105,16 @@ pub struct FrameRenderer<'w> {
     bottom: f64,
     threads: usize,
     /// The render threads, started once (`with_threads`), reused by every frame.
-    pool: Option<rayon::ThreadPool>,
+    pool: Option<BandPool>,
     /// Height-model post coordinates to camera-raster pixel-centre coordinates: scale, offset u, offset v.
     post_to_camera: (f64, f64, f64),
 }
+
+/// The frame buffer, shared by the bands that each write their own rows.
+struct FramePointer(*mut u8);
+
+// SAFETY: the bands write disjoint rows (see `FrameRenderer::render`).
+unsafe impl Sync for FramePointer {}
 
 /// Most render threads a renderer uses (more buy nothing on a 640x480 frame).
 pub const MAX_RENDER_THREADS: usize = 16;
@@ -317,22 +325,16 @@ impl<'w> FrameRenderer<'w> {
     }
 
     /// Renders with `threads` threads (rows split between them); 1 by default.
-    /// The threads are started here and live as long as the renderer. Should
-    /// the OS refuse them, frames are rendered on the caller's thread.
+    /// The caller renders one band and `threads - 1` helper threads the
+    /// others; they are started here and live as long as the
+    /// renderer. Should the OS refuse them, frames are rendered on the
+    /// caller's thread.
     pub fn with_threads(mut self, threads: usize) -> Self {
         self.threads = threads.clamp(1, MAX_RENDER_THREADS);
         self.pool = (self.threads > 1)
-            .then(|| {
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(self.threads)
-                    .thread_name(|i| format!("render-{i}"))
-                    .build()
-                    .ok()
-            })
+            .then(|| BandPool::new(self.threads))
             .flatten();
-        if self.pool.is_none() {
-            self.threads = 1;
-        }
+        self.threads = self.pool.as_ref().map_or(1, BandPool::bands);
         self
     }
 
@@ -472,15 +474,21 @@ impl<'w> FrameRenderer<'w> {
             .height
             .div_ceil(self.threads)
             .next_multiple_of(TILE_ROWS);
-        let mut parts = [RenderStats::default(); MAX_RENDER_THREADS];
-        pool.scope(|scope| {
-            for ((k, part), stats) in out
-                .chunks_mut(rows_per * self.width)
-                .enumerate()
-                .zip(parts.iter_mut())
-            {
-                scope.spawn(move |_| *stats = self.render_rows(pose, k * rows_per, part));
+        let band_len = rows_per * self.width;
+        let len = out.len();
+        let frame = FramePointer(out.as_mut_ptr());
+        let frame = &frame;
+        let parts = pool.run(&|k| {
+            let start = k * band_len;
+            if start >= len {
+                return RenderStats::default();
             }
+            let end = (start + band_len).min(len);
+            // SAFETY: band k is rows [k rows_per, (k + 1) rows_per) of
+            // `out`, which `run` gives to one thread only, and `out` is
+            // borrowed until `run` returns.
+            let part = unsafe { std::slice::from_raw_parts_mut(frame.0.add(start), end - start) };
+            self.render_rows(pose, k * rows_per, part)
         });
         let mut total = RenderStats::default();
         for s in &parts {

@@ -3,17 +3,21 @@
 //! Every stage binary installs [`CountingAllocator`] (the
 //! [`count_allocations!`](crate::count_allocations) macro): it forwards to the
 //! system allocator and counts, per thread, the allocations and
-//! reallocations Rust code makes. The harness reads the count around each
-//! `step` and records the allocations of the steps after warm-up in the
-//! stage's record (`extra.allocations`). What C++ libraries allocate (OpenCV
+//! reallocations Rust code makes, and the whole process's. The harness
+//! reads the counts around each `step` and records the allocations of the
+//! steps after warm-up in the stage's record (`extra.allocations`): the
+//! stage thread's own, and the process's (its helper threads, such as the
+//! source's render bands, included). What C++ libraries allocate (OpenCV
 //! inside the features stage) goes through `operator new`, not through here.
 //!
 //! To find what allocates, run a stage with `LODESTAR_ALLOCATION_TRAP=N`:
-//! it prints the backtrace of the first N allocations of steady-state steps
+//! it prints the backtrace of each of the first N allocations made in
+//! steady-state steps
 //! to its log (`OUT/logs/STAGE-0.log`).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use serde::Serialize;
 
@@ -29,7 +33,18 @@ thread_local! {
 /// The system allocator, counting this thread's allocations.
 pub struct CountingAllocator;
 
+/// Allocations by every thread of the process (the render helpers, say).
+static PROCESS_ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+thread_local! {
+    /// Set on threads that work beside the loop, not for it ([`off_the_loop`]).
+    static OFF_THE_LOOP: Cell<bool> = const { Cell::new(false) };
+}
+
 fn count() {
+    if !OFF_THE_LOOP.try_with(Cell::get).unwrap_or(true) {
+        PROCESS_ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+    }
     // During thread teardown the counters may be gone: nothing to count then.
     if IN_ICEORYX2.try_with(Cell::get).unwrap_or(false) {
         let _ = ICEORYX2_ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
@@ -42,7 +57,12 @@ fn count() {
             "allocation in a steady-state step:\n{}",
             std::backtrace::Backtrace::force_capture()
         );
-        TRAPS_LEFT.with(|n| n.set(n.get().saturating_sub(1)));
+        let left = TRAPS_LEFT.with(|n| {
+            n.set(n.get().saturating_sub(1));
+            n.get()
+        });
+        // Every allocation of the step is shown, until the traps run out.
+        TRAP.with(|t| t.set(left > 0));
     }
 }
 
@@ -94,14 +114,30 @@ pub fn this_thread() -> u64 {
     ALLOCATIONS.try_with(Cell::get).unwrap_or(0)
 }
 
+/// Leaves this thread's allocations out of [`whole_process`]: for a thread
+/// that works beside the loop by design, such as the writer of the stage's
+/// once-a-second records, whose JSON allocates whenever it runs.
+pub fn off_the_loop() {
+    OFF_THE_LOOP.with(|c| c.set(true));
+}
+
+/// Allocations every thread of the process has made so far (iceoryx2's
+/// included), but those [`off_the_loop`].
+pub fn whole_process() -> u64 {
+    PROCESS_ALLOCATIONS.load(Ordering::Relaxed)
+}
+
 /// Allocations this thread has made inside iceoryx2 calls so far.
 pub fn this_thread_in_iceoryx2() -> u64 {
     ICEORYX2_ALLOCATIONS.try_with(Cell::get).unwrap_or(0)
 }
 
-/// Runs `f`, an iceoryx2 call, counting what it allocates apart: iceoryx2
-/// 0.10 allocates the shared state of every sample it loans (one
-/// allocation a publish), which the stage's own code cannot avoid.
+/// Runs `f`, an iceoryx2 call, counting what it allocates apart. iceoryx2
+/// 0.10's own `ipc::Service` allocates the shared state of every sample it
+/// loans (one allocation a publish); lodestar's service type
+/// ([`crate::service::Ipc`]) recycles those blocks, so after a thread's
+/// first loan this counts nothing: a count here is a regression (or a new
+/// kind of iceoryx2 call) to look at.
 pub fn in_iceoryx2<R>(f: impl FnOnce() -> R) -> R {
     let outer = IN_ICEORYX2.with(|c| c.replace(true));
     let r = f();
@@ -123,10 +159,16 @@ pub struct StepAllocations {
     pub total: u64,
     /// The most one step made.
     pub max_per_step: u64,
-    /// Allocations inside iceoryx2's loans in those steps (one a publish).
+    /// Allocations inside iceoryx2's loans in those steps (none: see
+    /// [`in_iceoryx2`]).
     pub iceoryx2_total: u64,
     /// The most iceoryx2 made in one step.
     pub iceoryx2_max_per_step: u64,
+    /// Allocations by any thread of the process while those steps ran (the
+    /// stage's helper threads too), but the record writer's.
+    pub process_total: u64,
+    /// The most of them during one step.
+    pub process_max_per_step: u64,
     /// Whether the counting allocator is installed in this binary.
     pub counted: bool,
     #[serde(skip)]
@@ -142,15 +184,18 @@ impl StepAllocations {
         }
     }
 
-    /// Records one step whose own code made `allocations` and in whose
-    /// iceoryx2 calls `iceoryx2` were made.
-    pub fn record(&mut self, allocations: u64, iceoryx2: u64) {
+    /// Records one step whose own code made `allocations`, in whose
+    /// iceoryx2 calls `iceoryx2` were made, and during which the whole
+    /// process made `process`.
+    pub fn record(&mut self, allocations: u64, iceoryx2: u64, process: u64) {
         TRAP.with(|t| t.set(false));
         self.seen += 1;
         if self.seen <= WARM_UP_STEPS {
             return;
         }
         self.iceoryx2_total += iceoryx2;
+        self.process_total += process;
+        self.process_max_per_step = self.process_max_per_step.max(process);
         self.iceoryx2_max_per_step = self.iceoryx2_max_per_step.max(iceoryx2);
         self.steps += 1;
         self.total += allocations;

@@ -29,8 +29,11 @@ use crate::metrics::Metrics;
 use crate::wake::WakeBoard;
 use crate::window::TickWindow;
 
-/// The service type: inter-process, shared memory.
-pub type Svc = ipc::Service;
+/// The service type: inter-process, shared memory. lodestar's own copy of
+/// `ipc::Service` whose loans do not allocate ([`crate::service`]); every
+/// process of a run (stages, launcher, tools, benches) names it through this
+/// alias, so all of them open the bus with the same service type.
+pub type Svc = crate::service::Ipc;
 
 /// Publishers one topic allows: a stage's active instance and its warm spare,
 /// a swap's successor of another binary (or, after it, the spare it retires
@@ -527,13 +530,15 @@ impl<T: Message> Input<T> {
         }
     }
 
-    /// [`Input::drain`] through `window` ([`Input::next_within`]).
-    pub fn drain_within(&self, window: &mut TickWindow, metrics: &mut Metrics) -> Vec<T> {
-        let mut out = Vec::new();
-        while let Some(s) = self.next_within(window, metrics) {
-            out.push(*s.payload());
-        }
-        out
+    /// [`Input::drain`] through `window` ([`Input::next_within`]), as an
+    /// iterator that copies each sample out as it is taken: nothing is
+    /// allocated, so a stage's loop can drain without a heap.
+    pub fn drain_within<'a>(
+        &'a self,
+        window: &'a mut TickWindow,
+        metrics: &'a mut Metrics,
+    ) -> impl Iterator<Item = T> + 'a {
+        std::iter::from_fn(move || self.next_within(window, metrics).map(|s| *s.payload()))
     }
 
     /// [`Input::latest`] through `window` ([`Input::next_within`]).

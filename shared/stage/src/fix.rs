@@ -8,20 +8,25 @@ use nalgebra::{Matrix3, Vector3};
 /// The bearings of `fix` with their tangent sigmas, and its attitude
 /// covariance (`None` when the fix carries none, an all-zero matrix).
 pub fn bearing_frame(fix: &Fix) -> BearingFrame {
-    let bearings = fix
-        .entries()
-        .iter()
-        .map(|b| Bearing {
-            landmark: Vector3::from(b.landmark),
-            phi: b.phi,
-            lambda: b.lambda,
-            tan_sigma: Some(b.tan_sigma),
-        })
-        .collect();
+    let mut frame = BearingFrame {
+        bearings: Vec::new(),
+        attitude_covariance: None,
+    };
+    fill_bearing_frame(&mut frame, fix);
+    frame
+}
+
+/// [`bearing_frame`] into `frame`, reusing its bearings' capacity (the pkf
+/// stage's loop allocates nothing this way).
+pub fn fill_bearing_frame(frame: &mut BearingFrame, fix: &Fix) {
+    frame.bearings.clear();
+    frame.bearings.extend(fix.entries().iter().map(|b| Bearing {
+        landmark: Vector3::from(b.landmark),
+        phi: b.phi,
+        lambda: b.lambda,
+        tan_sigma: Some(b.tan_sigma),
+    }));
     let a = &fix.attitude_covariance;
     let attitude = Matrix3::from_fn(|i, j| a[i][j]);
-    BearingFrame {
-        bearings,
-        attitude_covariance: (attitude != Matrix3::zeros()).then_some(attitude),
-    }
+    frame.attitude_covariance = (attitude != Matrix3::zeros()).then_some(attitude);
 }

@@ -325,11 +325,13 @@ impl Harness {
                 let before = (
                     allocations::this_thread(),
                     allocations::this_thread_in_iceoryx2(),
+                    allocations::whole_process(),
                 );
                 let flow = stage.step(&mut ctx);
                 step_allocations.record(
                     allocations::this_thread() - before.0,
                     allocations::this_thread_in_iceoryx2() - before.1,
+                    allocations::whole_process().wrapping_sub(before.2),
                 );
                 match flow {
                     Ok(Flow::Continue) => {}

@@ -14,6 +14,7 @@ pub mod metrics;
 pub mod prior;
 pub mod scheduling;
 pub mod sequence;
+pub mod service;
 pub mod wake;
 pub mod window;
 
@@ -23,7 +24,7 @@ pub use config::{
     CameraConfig, FoxgloveConfig, MavlinkConfig, Mode, PipelineConfig, ReplayConfig,
     StagePriorities,
 };
-pub use fix::bearing_frame;
+pub use fix::{bearing_frame, fill_bearing_frame};
 pub use harness::{main_of, Context, Flow, Harness, Stage, StageArgs};
 pub use metrics::{Metrics, StageRecord};
 pub use sequence::FrameSequence;

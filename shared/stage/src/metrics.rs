@@ -43,6 +43,8 @@ pub struct Metrics {
 
 /// The most missed ticks a record lists (a run of hours keeps the first ones).
 const MAX_MISSED_TICKS: usize = 100_000;
+/// Missed ticks the list holds before it first grows.
+const MISSED_TICKS_RESERVED: usize = 4096;
 
 impl Metrics {
     /// Empty recording for `stage` instance `instance` with a deadline of `deadline_ns`.
@@ -63,7 +65,8 @@ impl Metrics {
             first_tick: None,
             last_tick: None,
             started_ns: now_ns(),
-            missed_ticks: Vec::new(),
+            // Room for a flight's misses without growing in the loop.
+            missed_ticks: Vec::with_capacity(MISSED_TICKS_RESERVED),
         }
     }
 
@@ -229,6 +232,7 @@ impl RecordWriter {
         let thread = std::thread::Builder::new()
             .name("record-writer".into())
             .spawn(move || {
+                crate::allocations::off_the_loop();
                 for (metrics, extra) in rx {
                     if let Err(e) = metrics.record(extra).write(&dir) {
                         eprintln!("{}: periodic record: {e:#}", metrics.stage);
