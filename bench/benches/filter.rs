@@ -89,6 +89,7 @@ fn main() {
         let frame = BearingFrame {
             bearings: bearings(n),
             attitude_covariance: Some(Matrix3::from_diagonal(&Vector3::new(9e-6, 9e-6, 1e-6))),
+            fix_covariance: None,
         };
         timed(&mut c, &samples, &format!("correct/{JOINT}/{n}"), |_| {
             black_box(joint.correct_frame(black_box(&prior), black_box(&frame)));

@@ -6,7 +6,8 @@ against their own covariance and its correlation from fix to fix
     python3 bench/scripts/fix_correlation.py OUT/trace.csv
 
 Per axis, with z = (fix - truth) / fix_s (fix_s the ransac stage's own
-sigma, before `bearing_sigma_scale`):
+sigma, before `fix_noise.white_scale`; `lodestar fix-noise` fits the same
+statistics into the noise model):
 
 - c2: the mean of z^2 (1 if the fix's covariance were its error's);
 - rho(L): the autocorrelation of z between fixes L ticks apart;

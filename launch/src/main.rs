@@ -4,6 +4,7 @@
 mod bench_cmd;
 mod correspondences_csv;
 mod demo;
+mod fix_noise_cmd;
 mod fuzz_cmd;
 mod locate_cmd;
 mod map_cmd;
@@ -27,7 +28,8 @@ use clap::{Parser, Subcommand};
 /// (simulated, or a recorded flight replayed) and writes report.json, the
 /// trace and plots; `stats` and `swap` act on a running one; `record` writes
 /// a simulated flight as a dataset. `world` and `map` make what a flight
-/// needs; `pose`, `locate`, `demo` and `montecarlo` run the parts offline;
+/// needs, and `fix-noise` measures its fixes' error model; `pose`, `locate`,
+/// `demo` and `montecarlo` run the parts offline;
 /// `bench` measures the pipeline.
 #[derive(Parser)]
 #[command(name = "lodestar", version)]
@@ -52,6 +54,9 @@ enum Command {
     World(world_cmd::WorldArgs),
     /// The map database: build it from a world's template orthophoto.
     Map(map_cmd::MapArgs),
+    /// The camera fixes' error model, measured against truth on a
+    /// calibration flight: the `[fix_noise]` table a scenario takes.
+    FixNoise(fix_noise_cmd::FixNoiseArgs),
     /// The whole pipeline: five stage processes over iceoryx2, swapped and
     /// restarted as asked or when one dies, evaluated, with report.json,
     /// trace.csv and plots (`--check`: the pre-flight check alone).
@@ -80,6 +85,7 @@ fn main() {
         Command::Montecarlo(args) => montecarlo_cmd::run(&args),
         Command::World(args) => world_cmd::run(&args),
         Command::Map(args) => map_cmd::run(&args),
+        Command::FixNoise(args) => fix_noise_cmd::run(&args),
         Command::Run(args) => pipeline::run_cmd::run(&args),
         Command::Record(args) => record_cmd::run(&args),
         Command::Stats(args) => pipeline::stats_cmd::run(&args),

@@ -72,6 +72,7 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         paced: false,
         stall_timeout: 10.0,
         spares: true,
+        reverse_route: false,
         build_missing: true,
         check: false,
         mavlink: None,

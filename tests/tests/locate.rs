@@ -159,9 +159,10 @@ fn default_poses(world: &World, n: usize, name: &str) -> Vec<CameraPose> {
 /// What a located photo of the default world must satisfy.
 ///
 /// - Error within 4 of the reported sigmas (largest axis) plus 3 m: the
-///   least-squares covariance is optimistic by about 4 in sigma (the
-///   README's `bearing_sigma_scale`, measured on the same two orthophotos:
-///   keypoint shifts are correlated across a frame), and 3 m is the
+///   least-squares covariance is optimistic (1.4-1.6x in sigma on
+///   average in flight, the README's "The noise model", and more in a
+///   frame's worst axis: keypoint shifts are correlated across a frame),
+///   and 3 m is the
 ///   template's 2 m pixel with the landmarks' height interpolation.
 /// - With at least 50 inliers (well-textured ground), centre within 15 m
 ///   and attitude within 1 degree, as `shared/mapdb/tests/frame_to_pose.rs`

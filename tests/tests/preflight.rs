@@ -3,7 +3,8 @@
 //! scenario is refused (route under the terrain, route off the world, an
 //! observation area off the map, a route over an area that leaves the map, a
 //! tick the renderer cannot feed), by `--check` and by a plain `run`, which
-//! must refuse before any stage starts. No stage flies here: the whole file
+//! must refuse before any stage starts; and a noise model that is out of
+//! range or the factor it replaced, refused naming the field. No stage flies here: the whole file
 //! takes seconds.
 
 use std::path::{Path, PathBuf};
@@ -390,4 +391,57 @@ fn a_replayed_flight_skips_the_route_checks_and_says_so() {
     );
     let stdout = passes(check(&path, &dir), "replay of a route under the terrain");
     assert!(stdout.contains("skipped: replay"), "{stdout}");
+}
+
+/// A scenario error that stops `run` before anything else (exit 1): its stderr.
+fn rejected(out: Output, what: &str) -> String {
+    let stderr = text(&out.stderr);
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "{what}: expected exit 1:\n{}\n{stderr}",
+        text(&out.stdout)
+    );
+    stderr
+}
+
+#[test]
+fn the_replaced_noise_factor_is_refused_naming_its_replacement() {
+    let dir = scratch("preflight-factor");
+    let s = scenario(&dir, "factor", "bearing_sigma_scale = 4.0");
+    let stderr = rejected(check(&s, &dir), "bearing_sigma_scale");
+    assert!(
+        stderr.contains("bearing_sigma_scale was replaced by the fix_noise table")
+            && stderr.contains("lodestar fix-noise")
+            && stderr.contains("factor.toml"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn a_fix_noise_table_out_of_range_is_refused_naming_the_field() {
+    let dir = scratch("preflight-fix-noise");
+    for (table, field) in [
+        (
+            "white_scale = 1.2\npersistent_scale = [0.8, 0.9, 0.9]\ntime_constant_s = [0.0, 3.0, 3.0]",
+            "fix_noise.time_constant_s x = 0",
+        ),
+        (
+            "white_scale = 1.2\npersistent_scale = [0.8, -1.0, 0.9]\ntime_constant_s = [3.0, 3.0, 3.0]",
+            "fix_noise.persistent_scale y = -1",
+        ),
+        (
+            "white_scale = nan\npersistent_scale = [0.8, 0.9, 0.9]\ntime_constant_s = [3.0, 3.0, 3.0]",
+            "fix_noise.white_scale = NaN",
+        ),
+        // A table missing a key is malformed, and says which.
+        (
+            "white_scale = 1.2\npersistent_scale = [0.8, 0.9, 0.9]",
+            "missing field `time_constant_s`",
+        ),
+    ] {
+        let s = scenario(&dir, "bad-noise", &format!("[fix_noise]\n{table}"));
+        let stderr = rejected(check(&s, &dir), field);
+        assert!(stderr.contains(field), "expected '{field}' in:\n{stderr}");
+    }
 }

@@ -11,10 +11,11 @@
 //! minute on a quiet machine including the import and the map build. With
 //! ORB's points at their pixel's centre, spread over the frame, and
 //! matched coarse to fine (2026-12-17): all 701 frames fixed, RMSE 6.97 m,
-//! ANEES 0.51. The fixes of these 70 s are better than the route's as a
-//! whole (11-12 m), so the one noise factor the scenario sets leaves the
-//! covariance conservative here and honest over the route (issue 13 puts a
-//! model in its place).
+//! ANEES 0.51. With the noise model measured on the default world, not on
+//! this one (2026-12-19: the scenario sets no `fix_noise`): RMSE 7.86 m,
+//! ANEES 0.55. The fixes of these 70 s are better than the route's as a
+//! whole (11-12 m), so a model measured over a route leaves the covariance
+//! conservative here (ANEES 0.94 over the whole route).
 
 use std::process::Command;
 

@@ -57,6 +57,10 @@ pub struct RunArgs {
     /// the process dies or is swapped (on|off).
     #[arg(long, default_value = "on", value_parser = parse_on_off, action = clap::ArgAction::Set)]
     pub spares: bool,
+    /// Fly the scenario's waypoints in reverse order (over the same map and
+    /// areas): e.g. the calibration flight of `lodestar fix-noise`.
+    #[arg(long)]
+    pub reverse_route: bool,
     /// Build the world and the map first if they are missing.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub build_missing: bool,
@@ -163,6 +167,13 @@ pub(crate) fn prepare(args: &RunArgs) -> Result<PipelineConfig> {
         );
     }
     config.seed = args.seed;
+    if args.reverse_route {
+        if config.replay.is_some() {
+            bail!("--reverse-route: a replayed flight's route is the recording's");
+        }
+        config.waypoints.reverse();
+        config.ticks = (config.reference()?.duration() / config.dt).floor() as u64;
+    }
     super::mavlink::apply(&mut config, args)?;
     super::foxglove::apply(&mut config, args)?;
     config.out =

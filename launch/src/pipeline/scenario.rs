@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use lodestar_montecarlo::Scenario;
 use lodestar_stage::{CameraConfig, Mode, PipelineConfig};
 use serde::Deserialize;
@@ -58,7 +58,10 @@ pub struct ScenarioFile {
     pub max_bearings: Option<usize>,
     /// One update per fix with the bearings' shared attitude error.
     pub shared_attitude_error: Option<bool>,
-    /// Factor on the bearings' angular noise.
+    /// The fixes' error model (`white_scale`, `persistent_scale`,
+    /// `time_constant_s`), as `lodestar fix-noise` prints it.
+    pub fix_noise: Option<lodestar_stage::FixNoise>,
+    /// Replaced by `fix_noise`: read only to say so.
     pub bearing_sigma_scale: Option<f64>,
     /// PKF elevation form: range or paper.
     pub pkf_form: Option<String>,
@@ -129,9 +132,7 @@ pub fn default_config() -> PipelineConfig {
         landmark_sigma: [2.0, 2.0, 3.0],
         max_bearings: 8,
         shared_attitude_error: true,
-        // Measured on the default scenario in lockstep (60 s, seed 1, joint update):
-        // 1, 2, 3, 4 give ANEES 10.9, 3.7, 1.6, 1.1 at position RMSE 10.2, 9.6, 8.4, 8.3 m.
-        bearing_sigma_scale: 4.0,
+        fix_noise: default_fix_noise(),
         pkf_form: "range".into(),
         render_threads: 2,
         min_height_agl: lodestar_stage::config::default_min_height_agl(),
@@ -144,6 +145,19 @@ pub fn default_config() -> PipelineConfig {
     }
 }
 
+/// The fixes' error model of the default world, measured by `lodestar
+/// fix-noise` (2026-12-19: the default route flown in reverse at seeds 7, 8
+/// and 9, so not on the flight it is used on, with the model of one such
+/// flight before it in the filter): 5910 fixes, `c²` 2.11 / 2.34 / 2.42,
+/// `ρ(1)` 0.31 / 0.38 / 0.36, `τ` 18 / 25 / 23 fixes.
+pub fn default_fix_noise() -> lodestar_stage::FixNoise {
+    lodestar_stage::FixNoise {
+        white_scale: 1.216,
+        persistent_scale: [0.806, 0.948, 0.937],
+        time_constant_s: [2.48, 3.93, 3.18],
+    }
+}
+
 /// The default config with the file's overrides; `ticks` follows the route
 /// unless the caller limits the duration.
 pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
@@ -151,6 +165,14 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
     let Some((path, f)) = file else {
         return Ok(c);
     };
+    if f.bearing_sigma_scale.is_some() {
+        bail!(
+            "scenario {}: bearing_sigma_scale was replaced by the fix_noise table \
+             (white_scale, persistent_scale, time_constant_s; README, \"The noise model\"), \
+             which `lodestar fix-noise` measures",
+            path.display()
+        );
+    }
     c.scenario = f.name.unwrap_or_else(|| {
         path.file_stem()
             .map_or("custom".into(), |s| s.to_string_lossy().into_owned())
@@ -179,7 +201,7 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
         landmark_sigma,
         max_bearings,
         shared_attitude_error,
-        bearing_sigma_scale,
+        fix_noise,
         pkf_form,
         render_threads,
         camera,

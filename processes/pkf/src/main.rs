@@ -1,7 +1,9 @@
 //! `lodestar-pkf`: the pseudo-measurement Kalman filter (paper sec. 3.2, 4).
 //! It predicts every tick with the acceleration the source applied (eq. 2,
 //! 11-12), corrects with each fix's bearings at the fix's capture tick
-//! (eq. 6, 10, 19; a late fix re-propagates the ticks after it), and
+//! (eq. 6, 10, 19; a late fix re-propagates the ticks after it), carries
+//! the part of the fixes' error that persists between frames as a shift of
+//! the position they see (`lodestar_filter::ShiftPkf`), and
 //! publishes the state and covariance of each tick once that tick's fix is
 //! in, or, in realtime, once waiting longer would make the command late.
 
@@ -9,14 +11,18 @@ use std::collections::VecDeque;
 use std::time::Duration;
 
 use anyhow::{ensure, Result};
-use lodestar_filter::{BearingFrame, BearingNoise, ElevationForm, Estimate, Pkf, Timeline};
+use lodestar_filter::{
+    BearingFrame, BearingNoise, ElevationForm, Estimate, Pkf, ShiftEstimate, ShiftPkf, Timeline,
+};
 use lodestar_messages::{EstimateMsg, Fix, FixStatus, Stamp, Tick, MAX_BEARINGS};
 use lodestar_stage::{
     fill_bearing_frame, main_of, now_ns, Context, Flow, Harness, Input, Mode, Output, Stage,
     TickWindow, Topic,
 };
-use nalgebra::{Matrix6, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix6, SMatrix, Vector3, Vector6};
 
+/// Where the hand-over state's shift part (3 + 81 + 9 numbers from 45) ends.
+const SHIFT_STATE_END: usize = 45 + 3 + 81 + 9;
 /// Ticks of history kept for late fixes.
 const HISTORY: usize = 64;
 /// Realtime: publish the prediction alone once a fix is this late (fraction of a tick).
@@ -36,9 +42,9 @@ struct Waiting {
 }
 
 struct PkfStage {
-    filter: Pkf,
-    initial: Estimate,
-    timeline: Option<Timeline<Pkf>>,
+    filter: ShiftPkf,
+    initial: ShiftEstimate,
+    timeline: Option<Timeline<ShiftPkf>>,
     waiting: Option<Waiting>,
     ticks: Input<Tick>,
     fixes: Input<Fix>,
@@ -80,7 +86,7 @@ impl PkfStage {
             "paper" => ElevationForm::Paper,
             _ => ElevationForm::Range,
         };
-        let filter = Pkf {
+        let pkf = Pkf {
             model: config.model(),
             noise: BearingNoise {
                 landmark_sigma: Vector3::from(config.landmark_sigma),
@@ -90,12 +96,16 @@ impl PkfStage {
             },
             elevation,
         };
+        let filter = ShiftPkf {
+            pkf,
+            persistent: config.fix_noise.persistent(),
+        };
         // The launch point is known to within the initial sigmas.
         let (x, sigma) = config.initial_estimate()?;
-        let initial = Estimate {
+        let initial = ShiftEstimate::new(&Estimate {
             x,
             p: Matrix6::from_diagonal(&sigma.component_mul(&sigma)),
-        };
+        });
         h.wake_on(&Topic::Ticks)?;
         h.wake_on(&Topic::Fixes)?;
         let bus = h.bus();
@@ -136,7 +146,7 @@ impl PkfStage {
         fix: bool,
     ) -> Result<()> {
         let timeline = self.timeline.as_ref().expect("started");
-        let e = timeline.current();
+        let e = timeline.current().estimate();
         let mut msg = EstimateMsg {
             stamp: Stamp::new(0, tick, capture_ns),
             x: e.x.into(),
@@ -252,7 +262,7 @@ impl PkfStage {
 /// A timeline of [`HISTORY`] ticks from `estimate` at `tick`, its storage
 /// set aside for one fix a tick (only one is ever applied) of up to
 /// [`MAX_BEARINGS`] bearings: the loop then stores fixes without allocating.
-fn timeline(filter: Pkf, estimate: Estimate, tick: u64) -> Timeline<Pkf> {
+fn timeline(filter: ShiftPkf, estimate: ShiftEstimate, tick: u64) -> Timeline<ShiftPkf> {
     let mut timeline = Timeline::new(filter, estimate, tick, HISTORY);
     timeline.reserve_frames(1, MAX_BEARINGS);
     timeline
@@ -332,7 +342,8 @@ impl Stage for PkfStage {
         let Some(t) = self.timeline.as_ref() else {
             return Vec::new();
         };
-        let e = t.current();
+        let state = t.current();
+        let e = state.estimate();
         let mut s: Vec<f64> = e.x.iter().copied().collect();
         s.extend(e.p.transpose().iter()); // row-major
         match self.waiting {
@@ -340,6 +351,11 @@ impl Stage for PkfStage {
             None => s.extend([0.0, 0.0]),
         }
         s.push(self.late_fixes as f64);
+        // From 45 on: the shift state, all nine states' covariance and the
+        // shift's level, row-major (a predecessor without them starts the shift afresh).
+        s.extend(state.x.iter().skip(6));
+        s.extend(state.p.transpose().iter());
+        s.extend(state.level.transpose().iter());
         s
     }
 
@@ -353,10 +369,23 @@ impl Stage for PkfStage {
             "pkf hand-over state has {} numbers, expected at least 42",
             state.len()
         );
-        let estimate = Estimate {
+        let mut estimate = ShiftEstimate::new(&Estimate {
             x: Vector6::from_column_slice(&state[..6]),
             p: Matrix6::from_row_slice(&state[6..42]),
-        };
+        });
+        if state.len() >= SHIFT_STATE_END {
+            let shift = &state[45..SHIFT_STATE_END];
+            estimate
+                .x
+                .fixed_rows_mut::<3>(6)
+                .copy_from_slice(&shift[..3]);
+            estimate.p = SMatrix::<f64, 9, 9>::from_row_slice(&shift[3..84]);
+            estimate.level = Matrix3::from_row_slice(&shift[84..93]);
+        }
+        ensure!(
+            estimate.is_finite(),
+            "pkf hand-over state is not finite: {estimate:?}"
+        );
         self.timeline = Some(timeline(self.filter, estimate, tick));
         let waiting = state.len() >= 45 && state[42] == 1.0;
         // Waiting for its fix: that fix is still to be applied here.

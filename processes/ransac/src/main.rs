@@ -131,18 +131,16 @@ impl Stage for Ransac {
                 let attitude_sigma = attitude_world.map_or(config.camera.attitude_sigma, |c| {
                     (c.trace() / 3.0).max(0.0).sqrt()
                 });
+                // The part of the fix's error new at every frame (`c_w`);
+                // the part that persists is the pkf stage's shift state.
+                let white = config.fix_noise.white_scale;
                 let noise = FixNoise {
-                    pixel_sigma: config.pixel_sigma.max(pose_fix.rms_px)
-                        * config.bearing_sigma_scale,
+                    pixel_sigma: config.pixel_sigma.max(pose_fix.rms_px) * white,
                     // Shared: the filter adds it once for the whole frame.
-                    attitude_sigma: if shared {
-                        0.0
-                    } else {
-                        attitude_sigma * config.bearing_sigma_scale
-                    },
+                    attitude_sigma: if shared { 0.0 } else { attitude_sigma * white },
                 };
                 if let (true, Some(c)) = (shared, attitude_world) {
-                    let c = c * config.bearing_sigma_scale.powi(2);
+                    let c = c * white.powi(2);
                     fix.attitude_covariance =
                         std::array::from_fn(|i| std::array::from_fn(|j| c[(i, j)]));
                 }

@@ -17,13 +17,15 @@
 pub mod ekf;
 pub mod measurement;
 pub mod pkf;
+pub mod shift;
 pub mod timeline;
 pub mod ukf;
 mod update;
 
 pub use measurement::{Bearing, BearingFrame, BearingNoise};
 pub use pkf::{ElevationForm, Pkf};
-pub use timeline::{Timeline, TimelineError};
+pub use shift::{fit_fix_errors, FixErrorFit, FixSample, PersistentError, ShiftEstimate, ShiftPkf};
+pub use timeline::{Timeline, TimelineError, TimelineFilter};
 
 use lodestar_flight::MotionModel;
 use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
@@ -91,11 +93,12 @@ pub enum Rejection {
     SingularInnovation,
 }
 
-/// The result of correcting with one frame's bearings.
+/// The result of correcting with one frame's bearings: the corrected state
+/// (an [`Estimate`] for the six-state filters) and what was used.
 #[derive(Clone, Debug)]
-pub struct Correction {
+pub struct Correction<S = Estimate> {
     /// The corrected estimate (the prior when nothing was accepted).
-    pub estimate: Estimate,
+    pub estimate: S,
     /// Bearings used.
     pub accepted: usize,
     /// Bearings not used, by index, with the reason.

@@ -66,6 +66,10 @@ pub struct BearingFrame {
     /// true direction `d` into the measured `d + d × ω`, rad²; `None` when
     /// the bearings' errors are independent.
     pub attitude_covariance: Option<Matrix3<f64>>,
+    /// Covariance of the fix's camera centre from its own inliers, m²: what
+    /// the persistent part of its error is scaled to ([`crate::ShiftPkf`]);
+    /// `None` when the frame is not a camera fix or it is unknown.
+    pub fix_covariance: Option<Matrix3<f64>>,
 }
 
 impl Clone for BearingFrame {
@@ -73,6 +77,7 @@ impl Clone for BearingFrame {
         Self {
             bearings: self.bearings.clone(),
             attitude_covariance: self.attitude_covariance,
+            fix_covariance: self.fix_covariance,
         }
     }
 
@@ -80,6 +85,7 @@ impl Clone for BearingFrame {
     fn clone_from(&mut self, source: &Self) {
         self.bearings.clone_from(&source.bearings);
         self.attitude_covariance = source.attitude_covariance;
+        self.fix_covariance = source.fix_covariance;
     }
 }
 
@@ -89,6 +95,7 @@ impl BearingFrame {
         Self {
             bearings,
             attitude_covariance: None,
+            fix_covariance: None,
         }
     }
 }

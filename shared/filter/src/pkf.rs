@@ -154,7 +154,7 @@ impl Pkf {
     /// `D` the predicted distance to the landmark, with `δφ cos λ = e_φ · δd`
     /// and `δλ = e_λ · δd` along the unit vectors of growing azimuth and
     /// elevation.
-    fn attitude_rows(&self, prior: &Estimate, b: &Bearing) -> [RowVector3<f64>; 2] {
+    pub(crate) fn attitude_rows(&self, prior: &Estimate, b: &Bearing) -> [RowVector3<f64>; 2] {
         let (sp, cp) = b.phi.sin_cos();
         let (sl, cl) = b.lambda.sin_cos();
         let d = Vector3::new(cl * cp, cl * sp, sl);

@@ -13,7 +13,30 @@ use std::collections::VecDeque;
 
 use nalgebra::Vector3;
 
-use crate::{Bearing, BearingFilter, BearingFrame, Correction, Estimate};
+use crate::{Bearing, BearingFilter, BearingFrame, Correction, Estimate, Pkf};
+
+/// What a [`Timeline`] needs of a filter: a prediction and a frame's
+/// correction over the filter's own state, as pure functions.
+pub trait TimelineFilter {
+    /// State and covariance: an [`Estimate`] for the six-state filters.
+    type State: Copy + std::fmt::Debug;
+    /// Prediction over one tick with the applied acceleration (eq. 10).
+    fn predict_state(&self, state: &Self::State, accel: &Vector3<f64>) -> Self::State;
+    /// Correction with one frame's bearings.
+    fn correct_state(&self, state: &Self::State, frame: &BearingFrame) -> Correction<Self::State>;
+}
+
+impl TimelineFilter for Pkf {
+    type State = Estimate;
+
+    fn predict_state(&self, state: &Estimate, accel: &Vector3<f64>) -> Estimate {
+        self.predict(state, accel)
+    }
+
+    fn correct_state(&self, state: &Estimate, frame: &BearingFrame) -> Correction {
+        self.correct_frame(state, frame)
+    }
+}
 
 /// Why a fix could not be placed on the timeline.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
@@ -37,20 +60,20 @@ pub enum TimelineError {
 }
 
 #[derive(Clone, Debug)]
-struct Entry {
+struct Entry<S> {
     tick: u64,
-    prior: Estimate,
+    prior: S,
     /// The frames applied at this tick are the first `live`; the rest is
     /// storage kept from earlier use, refilled before anything is allocated.
     frames: Vec<BearingFrame>,
     live: usize,
-    posterior: Estimate,
+    posterior: S,
     /// The acceleration applied from this tick to the next (`None` for the newest).
     command: Option<Vector3<f64>>,
 }
 
-impl Entry {
-    fn new(tick: u64, prior: Estimate) -> Self {
+impl<S: Copy> Entry<S> {
+    fn new(tick: u64, prior: S) -> Self {
         Self {
             tick,
             prior,
@@ -62,7 +85,7 @@ impl Entry {
     }
 
     /// Makes this the entry of `tick`, keeping the frames' storage.
-    fn reset(&mut self, tick: u64, prior: Estimate) {
+    fn reset(&mut self, tick: u64, prior: S) {
         self.tick = tick;
         self.prior = prior;
         self.live = 0;
@@ -98,18 +121,18 @@ impl Entry {
 /// becomes the newest, its frames' bearings refilled in place. With
 /// [`Timeline::reserve_frames`] nothing is allocated once running.
 #[derive(Clone, Debug)]
-pub struct Timeline<F> {
+pub struct Timeline<F: TimelineFilter> {
     filter: F,
-    entries: VecDeque<Entry>,
+    entries: VecDeque<Entry<F::State>>,
     /// Entries made ahead by [`Timeline::reserve_frames`], taken while the
     /// history grows to `capacity`.
-    spare: Vec<Entry>,
+    spare: Vec<Entry<F::State>>,
     capacity: usize,
 }
 
-impl<F: BearingFilter> Timeline<F> {
+impl<F: TimelineFilter> Timeline<F> {
     /// Starts at `tick` with `initial` as the estimate; keeps `capacity` ticks (at least 1).
-    pub fn new(filter: F, initial: Estimate, tick: u64, capacity: usize) -> Self {
+    pub fn new(filter: F, initial: F::State, tick: u64, capacity: usize) -> Self {
         let mut entries = VecDeque::with_capacity(capacity.max(1));
         entries.push_back(Entry::new(tick, initial));
         Self {
@@ -148,21 +171,21 @@ impl<F: BearingFilter> Timeline<F> {
     }
 
     /// The estimate at the newest tick.
-    pub fn current(&self) -> &Estimate {
+    pub fn current(&self) -> &F::State {
         &self.newest().posterior
     }
 
     /// The prediction for the newest tick, before any fix of that tick.
-    pub fn current_prior(&self) -> &Estimate {
+    pub fn current_prior(&self) -> &F::State {
         &self.newest().prior
     }
 
     /// The estimate at `tick`, if kept.
-    pub fn estimate_at(&self, tick: u64) -> Option<&Estimate> {
+    pub fn estimate_at(&self, tick: u64) -> Option<&F::State> {
         self.index_of(tick).map(|i| &self.entries[i].posterior)
     }
 
-    fn newest(&self) -> &Entry {
+    fn newest(&self) -> &Entry<F::State> {
         self.entries.back().expect("a timeline is never empty")
     }
 
@@ -173,10 +196,10 @@ impl<F: BearingFilter> Timeline<F> {
     }
 
     /// Predicts one tick ahead with the acceleration applied during it.
-    pub fn advance(&mut self, applied: &Vector3<f64>) -> &Estimate {
+    pub fn advance(&mut self, applied: &Vector3<f64>) -> &F::State {
         let last = self.entries.back_mut().expect("never empty");
         last.command = Some(*applied);
-        let prior = self.filter.predict(&last.posterior, applied);
+        let prior = self.filter.predict_state(&last.posterior, applied);
         let tick = last.tick + 1;
         // A full history gives its oldest entry (and its storage) to the newest.
         let reused = if self.entries.len() >= self.capacity {
@@ -201,11 +224,12 @@ impl<F: BearingFilter> Timeline<F> {
         &mut self,
         tick: u64,
         bearings: &[Bearing],
-    ) -> Result<Correction, TimelineError> {
+    ) -> Result<Correction<F::State>, TimelineError> {
         self.apply(tick, |stored| {
             stored.bearings.clear();
             stored.bearings.extend_from_slice(bearings);
             stored.attitude_covariance = None;
+            stored.fix_covariance = None;
         })
     }
 
@@ -214,7 +238,7 @@ impl<F: BearingFilter> Timeline<F> {
         &mut self,
         tick: u64,
         frame: &BearingFrame,
-    ) -> Result<Correction, TimelineError> {
+    ) -> Result<Correction<F::State>, TimelineError> {
         self.apply(tick, |stored| stored.clone_from(frame))
     }
 
@@ -224,7 +248,7 @@ impl<F: BearingFilter> Timeline<F> {
         &mut self,
         tick: u64,
         fill: impl FnOnce(&mut BearingFrame),
-    ) -> Result<Correction, TimelineError> {
+    ) -> Result<Correction<F::State>, TimelineError> {
         let current = self.current_tick();
         if tick > current {
             return Err(TimelineError::InFuture { tick, current });
@@ -237,7 +261,7 @@ impl<F: BearingFilter> Timeline<F> {
         fill(entry.store());
         let correction = self
             .filter
-            .correct_frame(&entry.posterior, &entry.frames[entry.live - 1]);
+            .correct_state(&entry.posterior, &entry.frames[entry.live - 1]);
         entry.posterior = correction.estimate;
         let filter = &self.filter;
         let entries = self.entries.make_contiguous();
@@ -246,10 +270,10 @@ impl<F: BearingFilter> Timeline<F> {
             let previous = &head[j - 1];
             let command = previous.command.expect("every older entry has its command");
             let entry = &mut tail[0];
-            entry.prior = filter.predict(&previous.posterior, &command);
+            entry.prior = filter.predict_state(&previous.posterior, &command);
             entry.posterior = entry.prior;
             for frame in &entry.frames[..entry.live] {
-                entry.posterior = filter.correct_frame(&entry.posterior, frame).estimate;
+                entry.posterior = filter.correct_state(&entry.posterior, frame).estimate;
             }
         }
         Ok(correction)
@@ -295,6 +319,7 @@ mod tests {
             attitude_covariance: k
                 .is_multiple_of(2)
                 .then(|| Matrix3::from_diagonal_element(1e-6)),
+            fix_covariance: None,
         }
     }
 

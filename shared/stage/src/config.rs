@@ -162,11 +162,10 @@ pub struct PipelineConfig {
     pub pixel_sigma: f64,
     /// Map landmark errors, m.
     pub landmark_sigma: [f64; 3],
-    /// Factor on the bearings' angular standard deviations, own and shared,
-    /// over what the fix's own covariance says (the fix covariance is
-    /// optimistic: inliers are truncated at the threshold and the map's
-    /// errors repeat between frames).
-    pub bearing_sigma_scale: f64,
+    /// How the fixes' error compares with their own covariance, new at
+    /// every frame and persisting between frames (scenario table
+    /// `fix_noise`; measured by `lodestar fix-noise`).
+    pub fix_noise: FixNoise,
     /// Most bearings of one fix given to the filter.
     pub max_bearings: usize,
     /// The PKF takes each fix's bearings in one update, with the attitude
@@ -365,6 +364,55 @@ impl MavlinkConfig {
     /// GPS_INPUT and ODOMETRY go out for every this-many-th tick.
     pub fn every_ticks(&self, dt: f64) -> u64 {
         ((1.0 / (dt * self.rate_hz)).round() as u64).max(1)
+    }
+}
+
+/// The camera fixes' error against their own centre covariance `P_fix`
+/// (docs/accuracy.md, "The noise model"): a part new at every frame, carried
+/// by the bearings' noise, and per world axis a part the same landmarks
+/// carry from frame to frame, carried by the PKF as a Gauss-Markov shift
+/// (`lodestar_filter::ShiftPkf`). Measured against truth by `lodestar
+/// fix-noise`, which prints this table.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FixNoise {
+    /// `c_w`: factor on the sigma of the bearings' own and shared noise.
+    pub white_scale: f64,
+    /// `c_m` per axis x, y, z: the persistent part's sigma over the fix's own (0: none).
+    pub persistent_scale: [f64; 3],
+    /// `T` per axis x, y, z: the persistent part's correlation time, s.
+    pub time_constant_s: [f64; 3],
+}
+
+impl FixNoise {
+    /// The persistent part as the filter takes it.
+    pub fn persistent(&self) -> lodestar_filter::PersistentError {
+        lodestar_filter::PersistentError {
+            scale: self.persistent_scale.into(),
+            time_constant_s: self.time_constant_s.into(),
+        }
+    }
+
+    /// Each number finite and within what a fix's error can be.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.white_scale.is_finite() && (0.1..=1000.0).contains(&self.white_scale)) {
+            bail!(
+                "fix_noise.white_scale = {}: must be within 0.1..=1000",
+                self.white_scale
+            );
+        }
+        for (axis, (&c, &t)) in ["x", "y", "z"]
+            .iter()
+            .zip(self.persistent_scale.iter().zip(&self.time_constant_s))
+        {
+            if !(c.is_finite() && (0.0..=1000.0).contains(&c)) {
+                bail!("fix_noise.persistent_scale {axis} = {c}: must be within 0..=1000");
+            }
+            if !(t.is_finite() && (1e-3..=1e5).contains(&t)) {
+                bail!("fix_noise.time_constant_s {axis} = {t}: must be within 0.001..=100000 s");
+            }
+        }
+        Ok(())
     }
 }
 
@@ -573,14 +621,7 @@ impl PipelineConfig {
                 lodestar_messages::MAX_BEARINGS
             );
         }
-        if !(self.bearing_sigma_scale.is_finite()
-            && (1.0..=1000.0).contains(&self.bearing_sigma_scale))
-        {
-            bail!(
-                "bearing_sigma_scale = {}: must be within 1..=1000",
-                self.bearing_sigma_scale
-            );
-        }
+        self.fix_noise.validate()?;
         if !matches!(self.pkf_form.as_str(), "range" | "paper") {
             bail!("pkf_form '{}': expected range or paper", self.pkf_form);
         }

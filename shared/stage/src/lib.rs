@@ -21,7 +21,7 @@ pub mod window;
 pub use bus::{Bus, FrameInput, FrameOutput, Input, Output, Topic};
 pub use clock::now_ns;
 pub use config::{
-    CameraConfig, FoxgloveConfig, MavlinkConfig, Mode, PipelineConfig, ReplayConfig,
+    CameraConfig, FixNoise, FoxgloveConfig, MavlinkConfig, Mode, PipelineConfig, ReplayConfig,
     StagePriorities,
 };
 pub use fix::{bearing_frame, fill_bearing_frame};

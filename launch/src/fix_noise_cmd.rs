@@ -1,0 +1,264 @@
+//! `lodestar fix-noise`: measures the camera fixes' error model against
+//! truth (README, "The noise model"). Flies a scenario's route in reverse,
+//! in lockstep, a few times (or reads a finished run's `trace.csv`), fits
+//! each axis's white and persistent part
+//! (`lodestar_filter::fit_fix_errors`) and prints the `[fix_noise]` table a
+//! scenario takes, also written to `OUT/fix_noise.toml` and, with the
+//! measured statistics, `OUT/fix_noise.json`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, ensure, Context, Result};
+use clap::Args;
+use lodestar_filter::{fit_fix_errors, FixErrorFit, FixSample};
+use lodestar_stage::Mode;
+use nalgebra::Vector3;
+
+use crate::pipeline::run_cmd::{self, RunArgs};
+
+/// `lodestar fix-noise`.
+#[derive(Args, Debug)]
+pub struct FixNoiseArgs {
+    /// Scenario to fly (TOML); the default scenario without one. Its route
+    /// is flown in reverse, so the model is not measured on the flight it
+    /// will be used on.
+    #[arg(long, conflicts_with = "trace")]
+    pub scenario: Option<PathBuf>,
+    /// Fly the scenario's route as it is, not reversed.
+    #[arg(long, conflicts_with = "trace")]
+    pub same_route: bool,
+    /// Fit finished runs' traces instead of flying, together (repeatable;
+    /// each one's `report.json` beside it gives the tick).
+    #[arg(long)]
+    pub trace: Vec<PathBuf>,
+    /// Seed of the first calibration flight (the others take the next ones).
+    #[arg(long, default_value_t = 7, conflicts_with = "trace")]
+    pub seed: u64,
+    /// Calibration flights, their fixes fitted together.
+    #[arg(long, default_value_t = 3, conflicts_with = "trace")]
+    pub flights: usize,
+    /// Fly only this many seconds of the route.
+    #[arg(long, conflicts_with = "trace")]
+    pub duration: Option<f64>,
+    /// Output folder (each flight's report and trace in `flight-K/`, and the model).
+    #[arg(long, default_value = "out/fix-noise")]
+    pub out: PathBuf,
+}
+
+/// Runs the command.
+pub fn run(args: &FixNoiseArgs) -> Result<()> {
+    ensure!(
+        args.flights >= 1,
+        "--flights {}: at least one",
+        args.flights
+    );
+    let traces: Vec<PathBuf> = match args.trace.is_empty() {
+        false => args.trace.clone(),
+        true => (0..args.flights)
+            .map(|k| {
+                let out = args.out.join(format!("flight-{k}"));
+                fly(args, args.seed + k as u64, &out)?;
+                Ok(out.join("trace.csv"))
+            })
+            .collect::<Result<_>>()?,
+    };
+    // The flights' fixes in one series, each flight's ticks past the last
+    // one's by more than the longest lag: no pair spans two flights.
+    let (mut samples, mut dt, mut offset) = (Vec::new(), None, 0);
+    for trace in &traces {
+        let tick = tick_of(&trace.with_file_name("report.json"))?;
+        if dt.is_some_and(|dt| dt != tick) {
+            bail!(
+                "{}: tick {tick} s, the other flights' {dt:?}",
+                trace.display()
+            );
+        }
+        dt = Some(tick);
+        let fixes = read_fixes(trace)?;
+        let last = fixes.iter().map(|s| s.tick).max().unwrap_or(0);
+        samples.extend(fixes.into_iter().map(|s| FixSample {
+            tick: s.tick + offset,
+            ..s
+        }));
+        offset += last + 1 + lodestar_filter::shift::MAX_LAG as u64;
+    }
+    let dt = dt.expect("at least one flight");
+    let fit = fit_fix_errors(&samples, dt).with_context(|| {
+        format!(
+            "{} fixes with a covariance in {}: too few to fit (at least 20)",
+            samples.len(),
+            traces
+                .iter()
+                .map(|t| t.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )
+    })?;
+    let table = fix_noise_toml(&fit);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    std::fs::write(args.out.join("fix_noise.toml"), &table)?;
+    std::fs::write(
+        args.out.join("fix_noise.json"),
+        serde_json::to_string_pretty(&fit_json(&fit, &traces))?,
+    )?;
+    eprintln!(
+        "{} fixes in {} flights; per axis x / y / z: c2 {:.2} / {:.2} / {:.2}, \
+         rho(1) {:.2} / {:.2} / {:.2}, tau {:.1} / {:.1} / {:.1} fixes",
+        fit.fixes,
+        traces.len(),
+        fit.c2.x,
+        fit.c2.y,
+        fit.c2.z,
+        fit.rho1.x,
+        fit.rho1.y,
+        fit.rho1.z,
+        fit.tau_ticks.x,
+        fit.tau_ticks.y,
+        fit.tau_ticks.z
+    );
+    print!("{table}");
+    Ok(())
+}
+
+/// One calibration flight: `lodestar run --mode lockstep --reverse-route` into `out`.
+fn fly(args: &FixNoiseArgs, seed: u64, out: &Path) -> Result<()> {
+    run_cmd::run(&RunArgs {
+        scenario: args.scenario.clone(),
+        mode: Mode::Lockstep,
+        duration: args.duration,
+        cores: Vec::new(), // all available
+        seed,
+        out: out.to_path_buf(),
+        run: "fix-noise".into(),
+        swap_at: Vec::new(),
+        kill_at: Vec::new(),
+        paced: false,
+        stall_timeout: 10.0,
+        spares: false,
+        reverse_route: !args.same_route,
+        build_missing: true,
+        check: false,
+        mavlink: None,
+        foxglove: None,
+        record: None,
+    })
+}
+
+/// The run's tick, s, from its report.
+fn tick_of(report: &Path) -> Result<f64> {
+    let text = std::fs::read_to_string(report)
+        .with_context(|| format!("cannot read {} (the run's report)", report.display()))?;
+    let json: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", report.display()))?;
+    let dt = json["tick_s"]
+        .as_f64()
+        .with_context(|| format!("{}: no number tick_s", report.display()))?;
+    ensure!(
+        dt > 0.0,
+        "{}: tick_s = {dt} is not positive",
+        report.display()
+    );
+    Ok(dt)
+}
+
+/// Every fix of the trace with a covariance: its error against the truth
+/// and its own sigma.
+fn read_fixes(trace: &Path) -> Result<Vec<FixSample>> {
+    let text = std::fs::read_to_string(trace)
+        .with_context(|| format!("cannot read trace {}", trace.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines
+        .next()
+        .with_context(|| format!("trace {} is empty", trace.display()))?
+        .split(',')
+        .collect();
+    let column = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .with_context(|| format!("trace {}: no column {name}", trace.display()))
+    };
+    let tick = column("tick")?;
+    let status = column("fix_status")?;
+    let truth = [column("x")?, column("y")?, column("z")?];
+    let fix = [column("fix_x")?, column("fix_y")?, column("fix_z")?];
+    let sigma = [column("fix_sx")?, column("fix_sy")?, column("fix_sz")?];
+    let mut samples = Vec::new();
+    for (n, line) in lines.enumerate() {
+        let cells: Vec<&str> = line.split(',').collect();
+        let row = n + 2;
+        if cells.len() != header.len() {
+            bail!(
+                "trace {} line {row}: {} cells, the header has {}",
+                trace.display(),
+                cells.len(),
+                header.len()
+            );
+        }
+        if cells[status] != "0" {
+            continue; // no fix this tick
+        }
+        let number = |i: usize| -> Result<f64> {
+            cells[i].parse().with_context(|| {
+                format!(
+                    "trace {} line {row}: {} = '{}' is not a number",
+                    trace.display(),
+                    header[i],
+                    cells[i]
+                )
+            })
+        };
+        let v = |c: [usize; 3]| -> Result<Vector3<f64>> {
+            Ok(Vector3::new(number(c[0])?, number(c[1])?, number(c[2])?))
+        };
+        let s = v(sigma)?;
+        if s.iter().any(|v| *v <= 0.0) {
+            continue; // a fix without a covariance
+        }
+        samples.push(FixSample {
+            tick: cells[tick].parse().with_context(|| {
+                format!(
+                    "trace {} line {row}: tick '{}'",
+                    trace.display(),
+                    cells[tick]
+                )
+            })?,
+            error: v(fix)? - v(truth)?,
+            sigma: s,
+        });
+    }
+    Ok(samples)
+}
+
+/// The `[fix_noise]` table of a scenario file.
+fn fix_noise_toml(fit: &FixErrorFit) -> String {
+    let p = &fit.persistent;
+    format!(
+        "[fix_noise]\nwhite_scale = {:.3}\npersistent_scale = [{:.3}, {:.3}, {:.3}]\n\
+         time_constant_s = [{:.2}, {:.2}, {:.2}]\n",
+        fit.white_scale,
+        p.scale.x,
+        p.scale.y,
+        p.scale.z,
+        p.time_constant_s.x,
+        p.time_constant_s.y,
+        p.time_constant_s.z
+    )
+}
+
+fn fit_json(fit: &FixErrorFit, traces: &[PathBuf]) -> serde_json::Value {
+    let v = |v: &Vector3<f64>| [v.x, v.y, v.z];
+    serde_json::json!({
+        "traces": traces.iter().map(|t| t.display().to_string()).collect::<Vec<_>>(),
+        "fixes": fit.fixes,
+        "c2": v(&fit.c2),
+        "rho1": v(&fit.rho1),
+        "tau_ticks": v(&fit.tau_ticks),
+        "fix_noise": {
+            "white_scale": fit.white_scale,
+            "persistent_scale": v(&fit.persistent.scale),
+            "time_constant_s": v(&fit.persistent.time_constant_s),
+        },
+    })
+}
