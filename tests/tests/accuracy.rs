@@ -95,7 +95,8 @@ fn whole_route_is_honest_on_every_axis_at_two_seeds() {
             .arg(&out)
             .output()
             .expect("lodestar fix-noise starts");
-        let stdout = succeed(run, &format!("fix-noise of seed {seed}"));
+        let stdout = String::from_utf8_lossy(&run.stdout).into_owned();
+        succeed(run, &format!("fix-noise of seed {seed}"));
         assert!(stdout.starts_with("[fix_noise]\n"), "{stdout}");
         let fit: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join("fix_noise.json")).unwrap())

@@ -10,7 +10,7 @@ use super::evaluator::Trace;
 
 /// The hand-over for instance `successor` of `stage`, from `trace`: the
 /// source's true state and clock, the features and ransac stages' prior (the
-/// PKF's newest estimate), the PKF's estimate and covariance, the control
+/// PKF's newest estimate), the PKF's estimate with its shift state, the control
 /// stage's newest command, the MAVLink bridge's newest estimate and fix.
 /// A process without a state of its own gets an empty one.
 pub fn recovery_handover(
@@ -49,6 +49,11 @@ pub fn recovery_handover(
             Some(e) => {
                 let mut s = estimate_to_state(&e);
                 s.extend([0.0, 0.0, e.late_fixes as f64]);
+                // From 45 on, as the PKF's own hand-over: the shift, the
+                // joint covariance and the shift's level, row-major.
+                s.extend(e.shift);
+                s.extend(e.joint_p.iter().flatten());
+                s.extend(e.shift_level.iter().flatten());
                 (e.stamp.tick, s)
             }
             None => (none, Vec::new()),

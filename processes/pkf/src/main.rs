@@ -23,6 +23,7 @@ use nalgebra::{Matrix3, Matrix6, SMatrix, Vector3, Vector6};
 
 /// Where the hand-over state's shift part (3 + 81 + 9 numbers from 45) ends.
 const SHIFT_STATE_END: usize = 45 + 3 + 81 + 9;
+const _: () = assert!(SHIFT_STATE_END <= lodestar_messages::HANDOVER_STATE_LEN);
 /// Ticks of history kept for late fixes.
 const HISTORY: usize = 64;
 /// Realtime: publish the prediction alone once a fix is this late (fraction of a tick).
@@ -146,7 +147,8 @@ impl PkfStage {
         fix: bool,
     ) -> Result<()> {
         let timeline = self.timeline.as_ref().expect("started");
-        let e = timeline.current().estimate();
+        let state = timeline.current();
+        let e = state.estimate();
         let mut msg = EstimateMsg {
             stamp: Stamp::new(0, tick, capture_ns),
             x: e.x.into(),
@@ -157,6 +159,17 @@ impl PkfStage {
         for i in 0..6 {
             for j in 0..6 {
                 msg.p[i][j] = e.p[(i, j)];
+            }
+        }
+        for i in 0..3 {
+            msg.shift[i] = state.x[6 + i];
+            for j in 0..3 {
+                msg.shift_level[i][j] = state.level[(i, j)];
+            }
+        }
+        for i in 0..9 {
+            for j in 0..9 {
+                msg.joint_p[i][j] = state.p[(i, j)];
             }
         }
         if !fix {

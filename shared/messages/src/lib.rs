@@ -19,8 +19,10 @@ pub const MAX_CORRESPONDENCES: usize = 512;
 /// Most bearings one fix passes to the filter.
 pub const MAX_BEARINGS: usize = 32;
 
-/// Length of the hand-over state vector (an estimate's 6 + 36 numbers and room to spare).
-pub const HANDOVER_STATE_LEN: usize = 48;
+/// Length of the hand-over state vector: the pkf's is the longest, an
+/// estimate's 6 + 36 numbers, 3 of its wait, then the shift filter's
+/// 3 + 81 + 9 (138 in all), with room to spare.
+pub const HANDOVER_STATE_LEN: usize = 160;
 
 /// Length of a stage name in [`StageStats`].
 pub const NAME_LEN: usize = 16;
@@ -523,6 +525,14 @@ pub struct EstimateMsg {
     pub accepted_bearings: u32,
     /// Fixes that arrived after their tick's estimate went out and were replayed.
     pub late_fixes: u64,
+    /// The fixes' persistent error, the filter's state beyond `x`
+    /// (`lodestar_filter::ShiftPkf`), m: with `joint_p` and `shift_level`
+    /// what a replacement of a crashed PKF needs to carry on unchanged.
+    pub shift: [f64; 3],
+    /// Covariance of `(x, shift)`, row-major; its top-left 6 x 6 is `p`.
+    pub joint_p: [[f64; 9]; 9],
+    /// The shift's stationary covariance, m², row-major.
+    pub shift_level: [[f64; 3]; 3],
 }
 
 impl Default for EstimateMsg {
@@ -535,6 +545,9 @@ impl Default for EstimateMsg {
             _pad: [0; 3],
             accepted_bearings: 0,
             late_fixes: 0,
+            shift: [0.0; 3],
+            joint_p: [[0.0; 9]; 9],
+            shift_level: [[0.0; 3]; 3],
         }
     }
 }
@@ -544,6 +557,9 @@ impl Validate for EstimateMsg {
         check_version(&self.stamp)?;
         finite("estimate.x", &self.x)?;
         finite_matrix("estimate.p", &self.p)?;
+        finite("estimate.shift", &self.shift)?;
+        finite_matrix("estimate.joint_p", &self.joint_p)?;
+        finite_matrix("estimate.shift_level", &self.shift_level)?;
         if (0..6).any(|i| self.p[i][i] < 0.0) {
             return Err(Invalid::OutOfRange {
                 field: "estimate.p (negative variance)",
