@@ -47,9 +47,11 @@ fn whole_route_is_honest_on_every_axis_at_two_seeds() {
         // The targets for the covariance, from the noise model
         // `lodestar fix-noise` measured on the route flown in reverse (the
         // fixes' persistent error a state of the filter, no tuned factor).
-        // Measured (2026-12-19): ANEES 0.95 and 0.82; per axis
-        // 1.03 / 0.82 / 0.86 and 0.91 / 0.82 / 0.79 (with the one noise
-        // factor it replaced: 1.04 / 1.55 / 0.57 and 1.01 / 1.67 / 0.57).
+        // Measured (2026-12-22, matches refined): ANEES 0.93 and 0.89; per
+        // axis 1.22 / 0.73 / 0.62 and 0.94 / 0.90 / 0.83 (unrefined, with
+        // the one noise factor the model replaced: 1.04 / 1.55 / 0.57 and
+        // 1.01 / 1.67 / 0.57; refined with the PKF's old landmark term,
+        // z 0.41 and 0.47).
         let anees = num(&a["anees"]);
         assert!((0.7..=1.4).contains(&anees), "seed {seed}: ANEES {anees}");
         let axes = a["nees_per_axis"].as_array().expect("nees_per_axis");
@@ -60,32 +62,35 @@ fn whole_route_is_honest_on_every_axis_at_two_seeds() {
                 "seed {seed}: NEES on {axis} {v} outside [0.5, 2]"
             );
         }
-        // Accuracy. Measured (2026-12-19): 2092 frames, 1981 and 1957
-        // fixes; fix error median 6.6 and 6.6 m; observed RMSE 4.93 and
-        // 4.83 m (the target is 3 m: not met); fix error / CRB
-        // median 1.21 and 1.18, 95th percentile 2.70 and 2.60. The bounds
-        // leave about 1.3x on the errors and the fixes' ratio, and sit
-        // below the one-pass matching without a grid that preceded these
-        // defaults (fix error median 9.0 m, 1862 fixes at seed 1).
-        assert!(num(&a["fixes"]) >= 1800.0, "seed {seed}: {a}");
-        assert!(num(&a["fix_error_median_m"]) <= 8.5, "seed {seed}: {a}");
+        // Accuracy: the targets, fix error median and observed
+        // RMSE at most 3 m, fix error / CRB at most 1.5 at the median.
+        // Measured (2026-12-22, matches refined): 2092 frames, 2024 and
+        // 2021 fixes; fix error median 2.57 and 2.56 m; observed RMSE 2.06
+        // and 1.87 m; fix error / CRB median 1.04 and 1.02, 95th
+        // percentile 2.28 and 2.43. Unrefined (2026-12-19): 1981 and 1957
+        // fixes, 6.6 and 6.6 m, 4.93 and 4.83 m, 1.21 and 1.18, 2.70 and
+        // 2.60, which fail these.
+        assert!(num(&a["fixes"]) >= 1900.0, "seed {seed}: {a}");
+        assert!(num(&a["fix_error_median_m"]) <= 3.0, "seed {seed}: {a}");
         assert!(
-            num(&a["position_rmse_observed_m"]) <= 6.0,
+            num(&a["position_rmse_observed_m"]) <= 3.0,
             "seed {seed}: {a}"
         );
         let bound = &a["fix_bound"];
         assert!(num(&bound["ratio_median"]) <= 1.5, "seed {seed}: {bound}");
-        assert!(num(&bound["ratio_p95"]) <= 3.5, "seed {seed}: {bound}");
+        assert!(num(&bound["ratio_p95"]) <= 3.0, "seed {seed}: {bound}");
         assert_eq!(r["lost_frames"], 0, "seed {seed}: {r}");
     }
     // The noise model measured on these forward flights describes the same
     // fixes as the shipped one, measured on the route flown in reverse.
-    // Measured (2026-12-19), seed 1 / seed 2: c_w 1.28 / 1.23, c_m
-    // 0.92 / 1.02 / 0.92 and 0.82 / 0.96 / 0.89, T 3.2 / 3.1 / 3.6 and
-    // 3.1 / 3.7 / 3.2 s, against 1.216, 0.81 / 0.95 / 0.94 and
-    // 2.5 / 3.9 / 3.2 s shipped: at most 5%, 14% and 29% apart, what one
-    // 200 s flight's sampling gives (its ~70 independent stretches of the
-    // persistent part). The bounds leave 1.7x on each.
+    // Measured (2026-12-19, unrefined, against that model), seed 1 / seed
+    // 2: at most 5%, 14% and 29% apart on c_w, c_m and T, what one 200 s
+    // flight's sampling gives (its ~70 independent stretches of the
+    // persistent part); the bounds leave 1.7x on each. Measured
+    // (2026-12-22, refined), seed 1 / seed 2: c_w 1.18 / 1.21, c_m
+    // 0.94 / 0.88 / 0.80 and 0.86 / 0.90 / 0.89, T 2.7 / 3.1 / 2.8 and
+    // 2.5 / 2.7 / 2.7 s, against 1.198, 0.90 / 0.94 / 0.92 and
+    // 2.6 / 3.3 / 3.0 s shipped: at most 2%, 13% and 18% apart.
     for seed in SEEDS {
         let out = dir.join(format!("fix-noise-{seed}"));
         let run = Command::new(binary("lodestar"))
@@ -103,13 +108,13 @@ fn whole_route_is_honest_on_every_axis_at_two_seeds() {
                 .unwrap();
         let model = &fit["fix_noise"];
         let shipped = [
-            (1.216, &model["white_scale"], 0.1),
-            (0.806, &model["persistent_scale"][0], 0.25),
-            (0.948, &model["persistent_scale"][1], 0.25),
-            (0.937, &model["persistent_scale"][2], 0.25),
-            (2.48, &model["time_constant_s"][0], 0.5),
-            (3.93, &model["time_constant_s"][1], 0.5),
-            (3.18, &model["time_constant_s"][2], 0.5),
+            (1.198, &model["white_scale"], 0.1),
+            (0.901, &model["persistent_scale"][0], 0.25),
+            (0.938, &model["persistent_scale"][1], 0.25),
+            (0.919, &model["persistent_scale"][2], 0.25),
+            (2.63, &model["time_constant_s"][0], 0.5),
+            (3.30, &model["time_constant_s"][1], 0.5),
+            (2.99, &model["time_constant_s"][2], 0.5),
         ];
         for (want, got, tolerance) in shipped {
             let got = num(got);

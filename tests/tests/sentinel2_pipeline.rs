@@ -15,7 +15,9 @@
 //! this one (2026-12-19: the scenario sets no `fix_noise`): RMSE 7.86 m,
 //! ANEES 0.55. The fixes of these 70 s are better than the route's as a
 //! whole (11-12 m), so a model measured over a route leaves the covariance
-//! conservative here (ANEES 0.94 over the whole route).
+//! conservative here (ANEES 0.94 over the whole route). With the matches
+//! refined against the template and the model re-measured on the default
+//! world (2026-12-22): 698 fixes, RMSE 6.07 m, ANEES 1.51.
 
 use std::process::Command;
 

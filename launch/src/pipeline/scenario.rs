@@ -48,6 +48,8 @@ pub struct ScenarioFile {
     pub coarse_to_fine: Option<bool>,
     /// Ratio test: candidates this close to the best are one place, px.
     pub match_distinct_px: Option<f64>,
+    /// Matches refined by patch correlation against the template.
+    pub refine_matches: Option<bool>,
     /// The stages' SCHED_FIFO priorities in realtime runs.
     pub scheduling: Option<lodestar_stage::StagePriorities>,
     /// Pixel noise, px.
@@ -126,10 +128,17 @@ pub fn default_config() -> PipelineConfig {
         feature_grid: lodestar_stage::config::default_feature_grid(),
         coarse_to_fine: false,
         match_distinct_px: lodestar_stage::config::default_match_distinct_px(),
-        pixel_sigma: 1.5,
-        // Template features lifted through a 2 m DEM: about a pixel of the
-        // 2 m template horizontally, the DEM's interpolation error vertically.
-        landmark_sigma: [2.0, 2.0, 3.0],
+        refine_matches: true,
+        // Refined matches at the true pose: 0.44 px median over seed
+        // 8675309's 60 s (0.94 px unrefined; docs/accuracy.md); the fix's
+        // own residual RMS is used where it is larger.
+        pixel_sigma: 0.5,
+        // None of its own: `fix_noise` is measured on the fixes' whole
+        // error, the landmarks' included (the fixes are solved from them),
+        // so a landmark term in the PKF would count it twice (at [2, 2, 3]
+        // m it left the vertical 2.5x too cautious once the matches were
+        // refined; docs/accuracy.md).
+        landmark_sigma: [0.0, 0.0, 0.0],
         max_bearings: 8,
         shared_attitude_error: true,
         fix_noise: default_fix_noise(),
@@ -146,15 +155,15 @@ pub fn default_config() -> PipelineConfig {
 }
 
 /// The fixes' error model of the default world, measured by `lodestar
-/// fix-noise` (2026-12-19: the default route flown in reverse at seeds 7, 8
-/// and 9, so not on the flight it is used on, with the model of one such
-/// flight before it in the filter): 5910 fixes, `c²` 2.11 / 2.34 / 2.42,
-/// `ρ(1)` 0.31 / 0.38 / 0.36, `τ` 18 / 25 / 23 fixes.
+/// fix-noise` (2026-12-22: the default route flown in reverse at seeds 7, 8
+/// and 9, so not on the flight it is used on, with refined matches and the
+/// previous model in the filter): 6071 fixes, `c²` 2.08 / 2.16 / 2.60,
+/// `ρ(1)` 0.39 / 0.41 / 0.32, `τ` 18 / 23 / 17 fixes.
 pub fn default_fix_noise() -> lodestar_stage::FixNoise {
     lodestar_stage::FixNoise {
-        white_scale: 1.216,
-        persistent_scale: [0.806, 0.948, 0.937],
-        time_constant_s: [2.48, 3.93, 3.18],
+        white_scale: 1.198,
+        persistent_scale: [0.901, 0.938, 0.919],
+        time_constant_s: [2.63, 3.30, 2.99],
     }
 }
 
@@ -197,6 +206,7 @@ pub fn resolve(file: Option<(&Path, ScenarioFile)>) -> Result<PipelineConfig> {
         feature_grid,
         coarse_to_fine,
         match_distinct_px,
+        refine_matches,
         pixel_sigma,
         landmark_sigma,
         max_bearings,

@@ -9,6 +9,7 @@ use anyhow::{bail, Context as _, Result};
 use hdrhistogram::Histogram;
 use lodestar_features::{Detector, DetectorKind, Grid};
 use lodestar_geometry::PinholeCamera;
+use lodestar_mapdb::refine::{GrayImage, PatchRefiner, RefineCounts, RefineOptions};
 use lodestar_mapdb::{
     match_frame, Correspondence, FrameMatchOptions, GuidedMatcher, MapDatabase, MatchFunnel,
 };
@@ -55,6 +56,11 @@ struct Features {
     scales: (f64, u64),
     /// Wall and CPU time of detection and of matching, per frame.
     phases: Phases,
+    /// Moves each guided match's landmark onto the ground its pixel sees
+    /// (`refine_matches`); `None` when off.
+    refiner: Option<PatchRefiner>,
+    refine_counts: RefineCounts,
+    refine_wall: Histogram<u64>,
 }
 
 /// Per-frame times of the stage's two phases: wall time (what the deadline
@@ -157,6 +163,11 @@ impl Features {
             unguided: 0,
             scales: (0.0, 0),
             phases: Phases::new(),
+            refiner: config
+                .refine_matches
+                .then(|| PatchRefiner::new(RefineOptions::default())),
+            refine_counts: RefineCounts::default(),
+            refine_wall: histogram(),
         })
     }
 }
@@ -242,7 +253,6 @@ impl Stage for Features {
                     .record(thread_cpu_ns().saturating_sub(cpu1).max(1));
                 Ok((features.len(), correspondences, funnel))
             });
-        drop(frame);
         let mut msg = Matches {
             stamp: Stamp::new(0, tick, header.stamp.capture_ns),
             guided: prior.is_some() as u8,
@@ -277,9 +287,45 @@ impl Stage for Features {
                         score: c.ratio as f64,
                     };
                 }
+                if let (Some(refiner), Some(p)) = (&mut self.refiner, &prior) {
+                    let refine_start = now_ns();
+                    // The image the points were detected in: the frame, or
+                    // its copy shrunk to the template's resolution.
+                    let image = match self.detector.shrunk() {
+                        Some((data, w, _h)) if w > 0 => GrayImage {
+                            data,
+                            width: w,
+                            height: data.len() / w,
+                            step: size.0 as f64 / w as f64,
+                        },
+                        _ => GrayImage {
+                            data: frame.payload(),
+                            width: size.0,
+                            height: size.1,
+                            step: 1.0,
+                        },
+                    };
+                    let count = msg.count as usize;
+                    for slot in &mut msg.correspondences[..count] {
+                        self.refine_counts.tried += 1;
+                        let pixel = slot.pixel.into();
+                        let landmark = slot.landmark.into();
+                        if let Some(r) =
+                            refiner.refine(&image, &self.world, &camera, &p.pose, &pixel, &landmark)
+                        {
+                            slot.landmark = r.landmark.into();
+                            self.refine_counts.refined += 1;
+                            self.refine_counts.shift_sum_m += r.shift_m;
+                        }
+                    }
+                    let _ = self
+                        .refine_wall
+                        .record(now_ns().saturating_sub(refine_start).max(1));
+                }
             }
             Err(e) => ctx.metrics.note_error(&format!("frame {tick}: {e}")),
         }
+        drop(frame);
         self.out.send(msg)?;
         ctx.metrics.served(tick, start, header.stamp.capture_ns);
         self.sequence.served(tick);
@@ -311,6 +357,16 @@ impl Stage for Features {
             "unguided_frames": self.unguided,
             "mean_detection_scale": mean_scale,
             "phases": self.phases.json(),
+            "refine": self.refiner.as_ref().map(|_| {
+                let c = &self.refine_counts;
+                serde_json::json!({
+                    "tried": c.tried,
+                    "refined": c.refined,
+                    "mean_shift_m": c.shift_sum_m / c.refined.max(1) as f64,
+                    "p50_ms": self.refine_wall.value_at_quantile(0.5) as f64 / 1e6,
+                    "p99_ms": self.refine_wall.value_at_quantile(0.99) as f64 / 1e6,
+                })
+            }),
         })
     }
 }

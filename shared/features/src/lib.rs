@@ -251,6 +251,8 @@ pub struct Detector {
 struct DetectScratch {
     /// The frame shrunk to the match resolution.
     small: Vec<u8>,
+    /// Its size when the last frame was shrunk; `None` when it was not.
+    small_size: Option<(usize, usize)>,
     shrink: Downscaler,
     /// Each candidate's grid cell and response.
     cells: Vec<(usize, f32)>,
@@ -495,6 +497,13 @@ impl Detector {
         }
     }
 
+    /// The last frame as shrunk by [`Detector::detect_scaled_into`], with
+    /// its width and height; `None` when it was detected at full size.
+    pub fn shrunk(&self) -> Option<(&[u8], usize, usize)> {
+        let (w, h) = self.scratch.small_size?;
+        Some((&self.scratch.small[..w * h], w, h))
+    }
+
     /// The kind.
     pub fn kind(&self) -> DetectorKind {
         self.kind
@@ -532,6 +541,7 @@ impl Detector {
         scale: f64,
         out: &mut Features,
     ) -> Result<(), FeatureError> {
+        self.scratch.small_size = None;
         if !(scale > 0.0 && scale < 0.95) {
             return self.detect_into(image, width, height, out);
         }
@@ -546,6 +556,7 @@ impl Detector {
         });
         self.scratch.small = small;
         let (w, h) = detected?;
+        self.scratch.small_size = Some((w, h));
         let (sx, sy) = (width as f64 / w as f64, height as f64 / h as f64);
         for p in &mut out.points {
             p.x = (p.x + 0.5) * sx - 0.5;

@@ -32,6 +32,7 @@ pub mod alignment;
 mod database;
 mod file;
 pub mod matching;
+pub mod refine;
 
 pub use database::{Area, BuildOptions, Landmark, MapDatabase, MapGeoref};
 pub use file::MapFileError;

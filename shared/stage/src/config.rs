@@ -158,6 +158,11 @@ pub struct PipelineConfig {
     /// `lodestar_mapdb::FrameMatchOptions::distinct_px`).
     #[serde(default = "default_match_distinct_px")]
     pub match_distinct_px: f64,
+    /// Each match's landmark moved to the ground point whose template patch
+    /// correlates best with the frame around its pixel (scenario key
+    /// `refine_matches`; `lodestar_mapdb::refine`).
+    #[serde(default)]
+    pub refine_matches: bool,
     /// Pixel noise assumed by the gate and the bearing noise, px.
     pub pixel_sigma: f64,
     /// Map landmark errors, m.
@@ -634,7 +639,7 @@ impl PipelineConfig {
             );
         }
         for (i, s) in self.landmark_sigma.iter().enumerate() {
-            positive(&format!("landmark_sigma[{i}]"), *s, 1e4, "m")?;
+            within(&format!("landmark_sigma[{i}]"), *s, 0.0, 1e4, "m")?;
         }
         within("min_height_agl", self.min_height_agl, 0.0, 1e5, "m")?;
         if !(1..=MAX_RENDER_THREADS).contains(&self.render_threads) {

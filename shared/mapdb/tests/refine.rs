@@ -1,0 +1,125 @@
+//! Patch refinement moves a match's landmark onto the ground its pixel sees.
+//!
+//! Frames rendered over the default world from known poses, matched against
+//! the map with the prediction `frame_to_pose.rs` uses (20 m and 2 degrees
+//! off); each match's error is the distance between its pixel and its
+//! landmark's projection at the true pose. The refined landmarks must sit
+//! closer: the descriptor match carries the detector's placement error of
+//! both images (about a pixel each), the correlation only the difference of
+//! the two orthophotos around the point.
+
+use lodestar_features::{Detector, DetectorKind};
+use lodestar_geometry::{CameraPose, PinholeCamera, PosePrior};
+use lodestar_mapdb::refine::{GrayImage, PatchRefiner, RefineOptions};
+use lodestar_mapdb::{frame_correspondences, Area, BuildOptions, FrameMatchOptions, MapDatabase};
+use lodestar_render::FrameRenderer;
+use lodestar_synthetic::{normal3, rng_for};
+use lodestar_world::generate::{generate_world, WorldSpec};
+use lodestar_world::World;
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use rand::Rng;
+
+const AREA: Area = Area {
+    x0: 1700.0,
+    y0: -900.0,
+    x1: 3300.0,
+    y1: 900.0,
+};
+
+fn pose_and_prior(world: &World, rng: &mut impl Rng) -> (CameraPose, PosePrior) {
+    let (x, y) = (
+        rng.random_range(2300.0..2700.0),
+        rng.random_range(-200.0..200.0),
+    );
+    let ground = world.height(x, y).unwrap();
+    let nadir = CameraPose::looking_down(
+        Vector3::new(x, y, ground + 1000.0),
+        rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+    );
+    let tilt = Rotation3::new(normal3(rng) * 2f64.to_radians()).into_inner();
+    let truth = CameraPose::new(tilt * nadir.rotation, nadir.centre);
+    let attitude_error = Rotation3::new(normal3(rng) * 2f64.to_radians()).into_inner();
+    let prior = PosePrior {
+        pose: CameraPose::new(
+            attitude_error * truth.rotation,
+            truth.centre + normal3(rng) * 20.0,
+        ),
+        centre_covariance: Matrix3::identity() * 400.0,
+        landmark_covariance: Matrix3::identity() * 4.0,
+        attitude_sigma: 3f64.to_radians(),
+        pixel_sigma: 1.5,
+    };
+    (truth, prior)
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+#[test]
+fn refined_landmarks_are_nearer_the_ground_their_pixels_see() {
+    let spec = WorldSpec {
+        extent: (1000.0, -1200.0, 4000.0, 1200.0),
+        ..Default::default()
+    };
+    let world = generate_world(&spec, &|_, _| {}).unwrap();
+    let kind = DetectorKind::Orb;
+    let options = BuildOptions {
+        detector: kind,
+        ..Default::default()
+    };
+    let map = MapDatabase::build(&world, &[AREA], &options, &|_, _| {}).unwrap();
+    let camera = PinholeCamera::new(554.0, 554.0, 320.0, 240.0);
+    let renderer = FrameRenderer::new(&world, camera, 640, 480);
+    let mut detector = Detector::new(kind.in_flight(), 1500).unwrap();
+    let mut refiner = PatchRefiner::new(RefineOptions::default());
+    let mut rng = rng_for("refine");
+    let mut frame = vec![0u8; 640 * 480];
+    let (mut before, mut after) = (Vec::new(), Vec::new());
+    let (mut tried, mut refined) = (0usize, 0usize);
+    for _ in 0..10 {
+        let (truth, prior) = pose_and_prior(&world, &mut rng);
+        renderer.render(&truth, &mut frame).unwrap();
+        let found = frame_correspondences(
+            &mut detector,
+            &map,
+            &camera,
+            &frame,
+            (640, 480),
+            Some(&prior),
+            world.height_range(),
+            &FrameMatchOptions::default(),
+        )
+        .unwrap();
+        let image = GrayImage {
+            data: &frame,
+            width: 640,
+            height: 480,
+            step: 1.0,
+        };
+        for c in &found.correspondences {
+            let Some(seen) = camera.project(&truth, &c.landmark) else {
+                continue;
+            };
+            let error = (seen - c.pixel).norm();
+            if error > 3.0 {
+                continue; // a wrong match: RANSAC's to reject
+            }
+            tried += 1;
+            let r = refiner.refine(&image, &world, &camera, &prior.pose, &c.pixel, &c.landmark);
+            let moved = r.map_or(c.landmark, |r| r.landmark);
+            refined += r.is_some() as usize;
+            before.push(error);
+            after.push((camera.project(&truth, &moved).unwrap() - c.pixel).norm());
+        }
+    }
+    let (b, a) = (median(&mut before), median(&mut after));
+    println!("{refined} of {tried} right matches refined; error at the true pose, median {b:.2} px before, {a:.2} px after");
+    assert!(tried > 300, "{tried} right matches");
+    assert!(refined * 2 > tried, "only {refined} of {tried} refined");
+    assert!(
+        a < 0.75 * b,
+        "median error {b:.2} px before, {a:.2} px after"
+    );
+}
