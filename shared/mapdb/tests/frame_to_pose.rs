@@ -12,63 +12,17 @@
 //! alike), so errors reach 2 to 2.5 times that sigma; 15 m is 3 times the
 //! largest sigma, and 1 degree is 15 m over the 1000 m range with margin.
 
+mod common;
+
+use common::{pose_and_prior, spec, AREA};
 use lodestar_features::{Detector, DetectorKind};
-use lodestar_geometry::{estimate_pose, CameraPose, PinholeCamera, PoseOptions, PosePrior};
+use lodestar_geometry::{estimate_pose, PinholeCamera, PoseOptions};
 use lodestar_mapdb::{
-    frame_correspondences, pixels_and_points, Area, BuildOptions, FrameMatchOptions, MapDatabase,
+    frame_correspondences, pixels_and_points, BuildOptions, FrameMatchOptions, MapDatabase,
 };
 use lodestar_render::FrameRenderer;
-use lodestar_synthetic::{normal3, rng_for};
-use lodestar_world::generate::{generate_world, terrain_height, WorldSpec};
-use lodestar_world::World;
-use nalgebra::{Matrix3, Rotation3, Vector3};
-use rand::Rng;
-
-fn spec() -> WorldSpec {
-    // A part of the default world (same seed and grid, so the same pixels).
-    WorldSpec {
-        extent: (1000.0, -1200.0, 4000.0, 1200.0),
-        ..Default::default()
-    }
-}
-
-const AREA: Area = Area {
-    x0: 1700.0,
-    y0: -900.0,
-    x1: 3300.0,
-    y1: 900.0,
-};
-
-/// A camera 1000 m above the ground of the area's middle, heading anywhere,
-/// tilted by `tilt_deg` per axis; and the filter's prediction of it: 20 m off
-/// per axis, and an attitude that is itself off by 2 degrees per axis (what
-/// the stage has: the commanded attitude, not the true one), with a stated
-/// uncertainty of 3 degrees.
-fn pose_and_prior(world: &World, rng: &mut impl Rng, tilt_deg: f64) -> (CameraPose, PosePrior) {
-    let (x, y) = (
-        rng.random_range(2300.0..2700.0),
-        rng.random_range(-200.0..200.0),
-    );
-    let ground = world.height(x, y).unwrap();
-    let nadir = CameraPose::looking_down(
-        Vector3::new(x, y, ground + 1000.0),
-        rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
-    );
-    let tilt = Rotation3::new(normal3(rng) * tilt_deg.to_radians()).into_inner();
-    let truth = CameraPose::new(tilt * nadir.rotation, nadir.centre);
-    let attitude_error = Rotation3::new(normal3(rng) * 2f64.to_radians()).into_inner();
-    let prior = PosePrior {
-        pose: CameraPose::new(
-            attitude_error * truth.rotation,
-            truth.centre + normal3(rng) * 20.0,
-        ),
-        centre_covariance: Matrix3::identity() * 400.0,
-        landmark_covariance: Matrix3::identity() * 4.0,
-        attitude_sigma: 3f64.to_radians(),
-        pixel_sigma: 1.5,
-    };
-    (truth, prior)
-}
+use lodestar_synthetic::rng_for;
+use lodestar_world::generate::{generate_world, terrain_height};
 
 #[test]
 fn rendered_frames_give_fixes_at_the_nominal_altitude() {

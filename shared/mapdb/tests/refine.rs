@@ -8,49 +8,16 @@
 //! both images (about a pixel each), the correlation only the difference of
 //! the two orthophotos around the point.
 
+mod common;
+
+use common::{pose_and_prior, spec, AREA};
 use lodestar_features::{Detector, DetectorKind};
-use lodestar_geometry::{CameraPose, PinholeCamera, PosePrior};
+use lodestar_geometry::PinholeCamera;
 use lodestar_mapdb::refine::{GrayImage, PatchRefiner, RefineOptions};
-use lodestar_mapdb::{frame_correspondences, Area, BuildOptions, FrameMatchOptions, MapDatabase};
+use lodestar_mapdb::{frame_correspondences, BuildOptions, FrameMatchOptions, MapDatabase};
 use lodestar_render::FrameRenderer;
-use lodestar_synthetic::{normal3, rng_for};
-use lodestar_world::generate::{generate_world, WorldSpec};
-use lodestar_world::World;
-use nalgebra::{Matrix3, Rotation3, Vector3};
-use rand::Rng;
-
-const AREA: Area = Area {
-    x0: 1700.0,
-    y0: -900.0,
-    x1: 3300.0,
-    y1: 900.0,
-};
-
-fn pose_and_prior(world: &World, rng: &mut impl Rng) -> (CameraPose, PosePrior) {
-    let (x, y) = (
-        rng.random_range(2300.0..2700.0),
-        rng.random_range(-200.0..200.0),
-    );
-    let ground = world.height(x, y).unwrap();
-    let nadir = CameraPose::looking_down(
-        Vector3::new(x, y, ground + 1000.0),
-        rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
-    );
-    let tilt = Rotation3::new(normal3(rng) * 2f64.to_radians()).into_inner();
-    let truth = CameraPose::new(tilt * nadir.rotation, nadir.centre);
-    let attitude_error = Rotation3::new(normal3(rng) * 2f64.to_radians()).into_inner();
-    let prior = PosePrior {
-        pose: CameraPose::new(
-            attitude_error * truth.rotation,
-            truth.centre + normal3(rng) * 20.0,
-        ),
-        centre_covariance: Matrix3::identity() * 400.0,
-        landmark_covariance: Matrix3::identity() * 4.0,
-        attitude_sigma: 3f64.to_radians(),
-        pixel_sigma: 1.5,
-    };
-    (truth, prior)
-}
+use lodestar_synthetic::rng_for;
+use lodestar_world::generate::generate_world;
 
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -59,11 +26,7 @@ fn median(v: &mut [f64]) -> f64 {
 
 #[test]
 fn refined_landmarks_are_nearer_the_ground_their_pixels_see() {
-    let spec = WorldSpec {
-        extent: (1000.0, -1200.0, 4000.0, 1200.0),
-        ..Default::default()
-    };
-    let world = generate_world(&spec, &|_, _| {}).unwrap();
+    let world = generate_world(&spec(), &|_, _| {}).unwrap();
     let kind = DetectorKind::Orb;
     let options = BuildOptions {
         detector: kind,
@@ -79,7 +42,7 @@ fn refined_landmarks_are_nearer_the_ground_their_pixels_see() {
     let (mut before, mut after) = (Vec::new(), Vec::new());
     let (mut tried, mut refined) = (0usize, 0usize);
     for _ in 0..10 {
-        let (truth, prior) = pose_and_prior(&world, &mut rng);
+        let (truth, prior) = pose_and_prior(&world, &mut rng, 2.0);
         renderer.render(&truth, &mut frame).unwrap();
         let found = frame_correspondences(
             &mut detector,
