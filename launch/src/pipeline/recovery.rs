@@ -3,7 +3,7 @@
 //! saw on the bus (a swap's hand-over comes from the old process itself).
 
 use lodestar_messages::{Handover, Stamp, HANDOVER_STATE_LEN};
-use lodestar_stage::prior::{estimate_to_state, prior_to_state};
+use lodestar_stage::prior::{pkf_state, prior_to_state};
 use lodestar_stage::PipelineConfig;
 
 use super::evaluator::Trace;
@@ -46,16 +46,7 @@ pub fn recovery_handover(
             prior_to_state(trace.last_estimate.as_ref()),
         ),
         "pkf" => match trace.last_estimate {
-            Some(e) => {
-                let mut s = estimate_to_state(&e);
-                s.extend([0.0, 0.0, e.late_fixes as f64]);
-                // From 45 on, as the PKF's own hand-over: the shift, the
-                // joint covariance and the shift's level, row-major.
-                s.extend(e.shift);
-                s.extend(e.joint_p.iter().flatten());
-                s.extend(e.shift_level.iter().flatten());
-                (e.stamp.tick, s)
-            }
+            Some(e) => (e.stamp.tick, pkf_state(&e, None)),
             None => (none, Vec::new()),
         },
         "control" => match trace.last_command {

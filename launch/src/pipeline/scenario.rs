@@ -135,9 +135,9 @@ pub fn default_config() -> PipelineConfig {
         pixel_sigma: 0.5,
         // None of its own: `fix_noise` is measured on the fixes' whole
         // error, the landmarks' included (the fixes are solved from them),
-        // so a landmark term in the PKF would count it twice (at [2, 2, 3]
-        // m it left the vertical 2.5x too cautious once the matches were
-        // refined; docs/accuracy.md).
+        // so a landmark term in the PKF would count it twice (with refined
+        // matches, [2, 2, 3] m gave a vertical NEES of 0.07 at seed 8675309
+        // and 0.41-0.47 over the whole route; docs/accuracy.md).
         landmark_sigma: [0.0, 0.0, 0.0],
         max_bearings: 8,
         shared_attitude_error: true,

@@ -9,7 +9,7 @@ use anyhow::{bail, Context as _, Result};
 use hdrhistogram::Histogram;
 use lodestar_features::{Detector, DetectorKind, Grid};
 use lodestar_geometry::PinholeCamera;
-use lodestar_mapdb::refine::{GrayImage, PatchRefiner, RefineCounts, RefineOptions};
+use lodestar_mapdb::refine::{GrayImage, PatchRefiner, RefineOptions};
 use lodestar_mapdb::{
     match_frame, Correspondence, FrameMatchOptions, GuidedMatcher, MapDatabase, MatchFunnel,
 };
@@ -61,6 +61,17 @@ struct Features {
     refiner: Option<PatchRefiner>,
     refine_counts: RefineCounts,
     refine_wall: Histogram<u64>,
+}
+
+/// What the refinement did over the flight, for the report.
+#[derive(Default)]
+struct RefineCounts {
+    /// Matches tried.
+    tried: u64,
+    /// Matches whose landmark moved.
+    refined: u64,
+    /// Sum of the ground shifts of those, m.
+    shift_sum_m: f64,
 }
 
 /// Per-frame times of the stage's two phases: wall time (what the deadline
@@ -292,11 +303,11 @@ impl Stage for Features {
                     // The image the points were detected in: the frame, or
                     // its copy shrunk to the template's resolution.
                     let image = match self.detector.shrunk() {
-                        Some((data, w, _h)) if w > 0 => GrayImage {
+                        Some((data, w, h)) => GrayImage {
                             data,
                             width: w,
-                            height: data.len() / w,
-                            step: size.0 as f64 / w as f64,
+                            height: h,
+                            step: size.0 as f64 / w.max(1) as f64,
                         },
                         _ => GrayImage {
                             data: frame.payload(),

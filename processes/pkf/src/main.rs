@@ -15,6 +15,7 @@ use lodestar_filter::{
     BearingFrame, BearingNoise, ElevationForm, Estimate, Pkf, ShiftEstimate, ShiftPkf, Timeline,
 };
 use lodestar_messages::{EstimateMsg, Fix, FixStatus, Stamp, Tick, MAX_BEARINGS};
+use lodestar_stage::prior::pkf_state;
 use lodestar_stage::{
     fill_bearing_frame, main_of, now_ns, Context, Flow, Harness, Input, Mode, Output, Stage,
     TickWindow, Topic,
@@ -138,27 +139,24 @@ impl PkfStage {
         })
     }
 
-    fn publish(
-        &mut self,
-        ctx: &mut Context,
-        tick: u64,
-        capture_ns: u64,
-        start_ns: u64,
-        fix: bool,
-    ) -> Result<()> {
-        let timeline = self.timeline.as_ref().expect("started");
-        let state = timeline.current();
-        let e = state.estimate();
+    /// The current estimate as published: the position and velocity with
+    /// their covariance, and the shift state beside them; `None` before
+    /// the first tick.
+    fn estimate_msg(&self, tick: u64, capture_ns: u64, fix: bool) -> Option<EstimateMsg> {
+        let state = self.timeline.as_ref()?.current();
         let mut msg = EstimateMsg {
             stamp: Stamp::new(0, tick, capture_ns),
-            x: e.x.into(),
+            x: state.estimate().x.into(),
             fix_applied: fix as u8,
             late_fixes: self.late_fixes,
             ..Default::default()
         };
-        for i in 0..6 {
-            for j in 0..6 {
-                msg.p[i][j] = e.p[(i, j)];
+        for i in 0..9 {
+            for j in 0..9 {
+                msg.joint_p[i][j] = state.p[(i, j)];
+            }
+            if i < 6 {
+                msg.p[i].copy_from_slice(&msg.joint_p[i][..6]);
             }
         }
         for i in 0..3 {
@@ -167,11 +165,18 @@ impl PkfStage {
                 msg.shift_level[i][j] = state.level[(i, j)];
             }
         }
-        for i in 0..9 {
-            for j in 0..9 {
-                msg.joint_p[i][j] = state.p[(i, j)];
-            }
-        }
+        Some(msg)
+    }
+
+    fn publish(
+        &mut self,
+        ctx: &mut Context,
+        tick: u64,
+        capture_ns: u64,
+        start_ns: u64,
+        fix: bool,
+    ) -> Result<()> {
+        let msg = self.estimate_msg(tick, capture_ns, fix).expect("started");
         if !fix {
             self.published_without_fix += 1;
         }
@@ -352,24 +357,10 @@ impl Stage for PkfStage {
     }
 
     fn handover_state(&self) -> Vec<f64> {
-        let Some(t) = self.timeline.as_ref() else {
-            return Vec::new();
-        };
-        let state = t.current();
-        let e = state.estimate();
-        let mut s: Vec<f64> = e.x.iter().copied().collect();
-        s.extend(e.p.transpose().iter()); // row-major
-        match self.waiting {
-            Some(w) => s.extend([1.0, w.capture_ns as f64]),
-            None => s.extend([0.0, 0.0]),
-        }
-        s.push(self.late_fixes as f64);
-        // From 45 on: the shift state, all nine states' covariance and the
-        // shift's level, row-major (a predecessor without them starts the shift afresh).
-        s.extend(state.x.iter().skip(6));
-        s.extend(state.p.transpose().iter());
-        s.extend(state.level.transpose().iter());
-        s
+        // A predecessor without the shift's part (45 numbers) starts the shift afresh.
+        self.estimate_msg(0, 0, false).map_or_else(Vec::new, |e| {
+            pkf_state(&e, self.waiting.map(|w| w.capture_ns))
+        })
     }
 
     fn take_over(&mut self, last_tick: Option<u64>, state: &[f64]) -> Result<()> {

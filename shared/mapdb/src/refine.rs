@@ -17,6 +17,7 @@
 //! camera's jitter only.
 
 use lodestar_geometry::{CameraPose, PinholeCamera};
+use lodestar_world::raster::bilinear_centres;
 use lodestar_world::World;
 use nalgebra::{Matrix2, Vector2, Vector3};
 
@@ -45,19 +46,7 @@ impl GrayImage<'_> {
     /// Bilinear value at centre coordinates `q`; `None` off the image.
     #[inline]
     fn sample(&self, q: &Vector2<f64>) -> Option<f32> {
-        if !(q.x >= 0.0 && q.y >= 0.0) {
-            return None;
-        }
-        let (c, r) = (q.x as usize, q.y as usize);
-        if c + 1 >= self.width || r + 1 >= self.height {
-            return None;
-        }
-        let (fx, fy) = ((q.x - c as f64) as f32, (q.y - r as f64) as f32);
-        let i = r * self.width + c;
-        let at = |k: usize| self.data[k] as f32;
-        let top = at(i) + (at(i + 1) - at(i)) * fx;
-        let bottom = at(i + self.width) + (at(i + self.width + 1) - at(i + self.width)) * fx;
-        Some(top + (bottom - top) * fy)
+        bilinear_centres(self.data, self.width, self.height, q.x, q.y).map(|v| v as f32)
     }
 }
 
@@ -93,17 +82,6 @@ pub struct Refined {
     pub shift_m: f64,
     /// The peak's normalised cross-correlation.
     pub correlation: f32,
-}
-
-/// Counts of a frame's refinements, for the stage's report.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct RefineCounts {
-    /// Matches tried.
-    pub tried: u64,
-    /// Matches whose landmark moved.
-    pub refined: u64,
-    /// Sum of the ground shifts of those, m.
-    pub shift_sum_m: f64,
 }
 
 /// Refines matches; holds the patch buffers, reused from match to match.

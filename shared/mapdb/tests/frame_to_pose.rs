@@ -14,9 +14,9 @@
 
 mod common;
 
-use common::{pose_and_prior, spec, AREA};
+use common::{camera, orb_world_and_map, pose_and_prior, spec, AREA};
 use lodestar_features::{Detector, DetectorKind};
-use lodestar_geometry::{estimate_pose, PinholeCamera, PoseOptions};
+use lodestar_geometry::{estimate_pose, PoseOptions};
 use lodestar_mapdb::{
     frame_correspondences, pixels_and_points, BuildOptions, FrameMatchOptions, MapDatabase,
 };
@@ -26,14 +26,9 @@ use lodestar_world::generate::{generate_world, terrain_height};
 
 #[test]
 fn rendered_frames_give_fixes_at_the_nominal_altitude() {
-    let world = generate_world(&spec(), &|_, _| {}).unwrap();
+    let (world, map) = orb_world_and_map();
     let kind = DetectorKind::Orb;
-    let options = BuildOptions {
-        detector: kind,
-        ..Default::default()
-    };
-    let map = MapDatabase::build(&world, &[AREA], &options, &|_, _| {}).unwrap();
-    let camera = PinholeCamera::new(554.0, 554.0, 320.0, 240.0);
+    let camera = camera();
     let renderer = FrameRenderer::new(&world, camera, 640, 480);
     let mut detector = Detector::new(kind.in_flight(), 1500).unwrap();
     let mut rng = rng_for("frame_to_pose");
@@ -88,13 +83,8 @@ fn rendered_frames_give_fixes_at_the_nominal_altitude() {
 ///   letting in more wrong ones than right ones it adds.
 #[test]
 fn guided_matching_variants_find_what_one_pass_finds() {
-    let world = generate_world(&spec(), &|_, _| {}).unwrap();
-    let options = BuildOptions {
-        detector: DetectorKind::Orb,
-        ..Default::default()
-    };
-    let map = MapDatabase::build(&world, &[AREA], &options, &|_, _| {}).unwrap();
-    let camera = PinholeCamera::new(554.0, 554.0, 320.0, 240.0);
+    let (world, map) = orb_world_and_map();
+    let camera = camera();
     let renderer = FrameRenderer::new(&world, camera, 640, 480);
     let mut detector = Detector::new(DetectorKind::Orb, 1500).unwrap();
     let mut rng = rng_for("coarse_to_fine");

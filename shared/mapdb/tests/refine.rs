@@ -10,14 +10,12 @@
 
 mod common;
 
-use common::{pose_and_prior, spec, AREA};
+use common::{camera, orb_world_and_map, pose_and_prior};
 use lodestar_features::{Detector, DetectorKind};
-use lodestar_geometry::PinholeCamera;
 use lodestar_mapdb::refine::{GrayImage, PatchRefiner, RefineOptions};
-use lodestar_mapdb::{frame_correspondences, BuildOptions, FrameMatchOptions, MapDatabase};
+use lodestar_mapdb::{frame_correspondences, FrameMatchOptions};
 use lodestar_render::FrameRenderer;
 use lodestar_synthetic::rng_for;
-use lodestar_world::generate::generate_world;
 
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -26,14 +24,9 @@ fn median(v: &mut [f64]) -> f64 {
 
 #[test]
 fn refined_landmarks_are_nearer_the_ground_their_pixels_see() {
-    let world = generate_world(&spec(), &|_, _| {}).unwrap();
+    let (world, map) = orb_world_and_map();
     let kind = DetectorKind::Orb;
-    let options = BuildOptions {
-        detector: kind,
-        ..Default::default()
-    };
-    let map = MapDatabase::build(&world, &[AREA], &options, &|_, _| {}).unwrap();
-    let camera = PinholeCamera::new(554.0, 554.0, 320.0, 240.0);
+    let camera = camera();
     let renderer = FrameRenderer::new(&world, camera, 640, 480);
     let mut detector = Detector::new(kind.in_flight(), 1500).unwrap();
     let mut refiner = PatchRefiner::new(RefineOptions::default());

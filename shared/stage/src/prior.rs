@@ -67,6 +67,25 @@ pub fn estimate_to_state(e: &EstimateMsg) -> Vec<f64> {
     s
 }
 
+/// The PKF's hand-over state, from the estimate it last published (the
+/// PKF's own hand-over and crash recovery's alike): the estimate's 42
+/// numbers; whether it waits for its tick's fix and that frame's capture
+/// time (`[1, capture_ns]`, or `[0, 0]`); its late-fix count; then, from
+/// 45, the shift, the joint covariance and the shift's level, row-major
+/// (138 in all).
+pub fn pkf_state(e: &EstimateMsg, waiting_capture_ns: Option<u64>) -> Vec<f64> {
+    let mut s = estimate_to_state(e);
+    match waiting_capture_ns {
+        Some(capture_ns) => s.extend([1.0, capture_ns as f64]),
+        None => s.extend([0.0, 0.0]),
+    }
+    s.push(e.late_fixes as f64);
+    s.extend(e.shift);
+    s.extend(e.joint_p.iter().flatten());
+    s.extend(e.shift_level.iter().flatten());
+    s
+}
+
 /// The inverse of [`estimate_to_state`], at `tick`.
 pub fn estimate_from_state(state: &[f64], tick: u64) -> Option<EstimateMsg> {
     if state.len() < 42 {

@@ -89,23 +89,7 @@ impl<T: Copy + Into<f64>> Raster<T> {
     /// `(col, row)`'s centre is at `(col, row)`); `None` outside.
     #[inline]
     pub fn sample_centres(&self, u: f64, v: f64) -> Option<f64> {
-        if !(u >= 0.0 && v >= 0.0) {
-            return None;
-        }
-        let (c, r) = (u as usize, v as usize);
-        if c + 1 >= self.width || r + 1 >= self.height {
-            return None;
-        }
-        let (fx, fy) = (u - c as f64, v - r as f64);
-        let i = r * self.width + c;
-        let (a, b) = (self.data[i].into(), self.data[i + 1].into());
-        let (d, e) = (
-            self.data[i + self.width].into(),
-            self.data[i + self.width + 1].into(),
-        );
-        let top = a + (b - a) * fx;
-        let bottom = d + (e - d) * fx;
-        Some(top + (bottom - top) * fy)
+        bilinear_centres(&self.data, self.width, self.height, u, v)
     }
 
     /// The CRS extent covered by pixel centres: `(e_min, n_min, e_max, n_max)`.
@@ -114,6 +98,34 @@ impl<T: Copy + Into<f64>> Raster<T> {
         let (e1, n0) = self.to_crs(self.width as f64 - 0.5, self.height as f64 - 0.5);
         (e0, n0, e1, n1)
     }
+}
+
+/// Bilinear interpolation in a row-major `width` x `height` grid at `(u, v)`
+/// in centre coordinates (value `(col, row)` at `(col, row)`); `None`
+/// outside the span of the centres. A raster's [`Raster::sample_centres`],
+/// for grids held elsewhere (a frame in shared memory).
+#[inline]
+pub fn bilinear_centres<T: Copy + Into<f64>>(
+    data: &[T],
+    width: usize,
+    height: usize,
+    u: f64,
+    v: f64,
+) -> Option<f64> {
+    if !(u >= 0.0 && v >= 0.0) {
+        return None;
+    }
+    let (c, r) = (u as usize, v as usize);
+    if c + 1 >= width || r + 1 >= height {
+        return None;
+    }
+    let (fx, fy) = (u - c as f64, v - r as f64);
+    let i = r * width + c;
+    let (a, b) = (data[i].into(), data[i + 1].into());
+    let (d, e) = (data[i + width].into(), data[i + width + 1].into());
+    let top = a + (b - a) * fx;
+    let bottom = d + (e - d) * fx;
+    Some(top + (bottom - top) * fy)
 }
 
 #[cfg(test)]

@@ -1,10 +1,12 @@
 //! What the map tests share: a part of the default world, its observation
 //! area, and a camera pose with the filter's prediction of it.
 
+use lodestar_features::DetectorKind;
+use lodestar_geometry::PinholeCamera;
 use lodestar_geometry::{CameraPose, PosePrior};
-use lodestar_mapdb::Area;
+use lodestar_mapdb::{Area, BuildOptions, MapDatabase};
 use lodestar_synthetic::normal3;
-use lodestar_world::generate::WorldSpec;
+use lodestar_world::generate::{generate_world, WorldSpec};
 use lodestar_world::World;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use rand::Rng;
@@ -54,4 +56,20 @@ pub fn pose_and_prior(world: &World, rng: &mut impl Rng, tilt_deg: f64) -> (Came
         pixel_sigma: 1.5,
     };
     (truth, prior)
+}
+
+/// [`spec`]'s world and its ORB map over [`AREA`].
+pub fn orb_world_and_map() -> (World, MapDatabase) {
+    let world = generate_world(&spec(), &|_, _| {}).unwrap();
+    let options = BuildOptions {
+        detector: DetectorKind::Orb,
+        ..Default::default()
+    };
+    let map = MapDatabase::build(&world, &[AREA], &options, &|_, _| {}).unwrap();
+    (world, map)
+}
+
+/// The default scenario's 640 x 480 camera.
+pub fn camera() -> PinholeCamera {
+    PinholeCamera::new(554.0, 554.0, 320.0, 240.0)
 }
