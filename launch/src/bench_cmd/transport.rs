@@ -9,11 +9,14 @@
 //! `iceoryx2_event`, on iceoryx2's own event in a WaitSet (a Unix datagram
 //! and epoll); the socket in a blocking read; crossbeam in a blocking recv,
 //! whose futex wake-up between two threads of one process is the floor. The
-//! sender waits 5 ms between frames so the receiver is asleep each time. The
+//! sender waits 5 ms between sends so the receiver is asleep each time. The
 //! hop is measured from the sender's timestamp, taken right before the send,
 //! to the receiver holding the whole frame, on CLOCK_MONOTONIC; sender on
-//! core 0, receiver on core 1. The transports take turns frame size by frame
-//! size, so a slow minute of the VM falls on all of them.
+//! core 0, receivers on core 1. With the receivers asleep, all transports of
+//! a size (and the three bare wake-ups) fly at once, taking turns frame by
+//! frame: the VM's wake-up of an idle core moves by a third from one stretch
+//! of seconds to the next, so only hops timed side by side are compared.
+//! Spinning receivers are timed one transport at a time.
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::io::{AsRawFd, FromRawFd, OwnedFd};
@@ -108,6 +111,9 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
             let mut seen = 0;
             let mut last = now_ns();
             let mut since = wake.sequence();
+            // The stamp to this process running again after its sleep.
+            let mut woken = histogram();
+            let mut woke_ns = 0;
             while seen < args.frames + WARMUP {
                 if args.awake {
                     std::hint::spin_loop();
@@ -118,9 +124,11 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
                             Duration::from_secs(10),
                         )
                         .map_err(|e| anyhow!("WaitSet: {e:?}"))?;
+                    woke_ns = now_ns();
                     let _ = listener.try_wait(|_| {});
                 } else {
                     wake.sleep(since, Duration::from_secs(10));
+                    woke_ns = now_ns();
                     since = wake.sequence();
                 }
                 if let Some(f) = frames.latest(&mut metrics) {
@@ -136,10 +144,20 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
                     last = now_ns();
                     if seen > WARMUP {
                         h.record(hop.max(1))?;
+                        if !args.awake {
+                            let stamp = f.user_header().stamp.publish_ns;
+                            woken.record(woke_ns.saturating_sub(stamp).max(1))?;
+                        }
                     }
                 } else if now_ns() - last > 10_000_000_000 {
                     bail!("no frame for 10 s");
                 }
+            }
+            if !args.awake {
+                let mut v = summary(&h);
+                v["woken_p50_us"] = json!(woken.value_at_quantile(0.5) as f64 / 1e3);
+                println!("{v}");
+                return Ok(());
             }
         }
         "futex" | "eventfd" | "datagram" => {
@@ -303,35 +321,8 @@ fn finish_peer(child: std::process::Child) -> Result<Value> {
     serde_json::from_str(&last).with_context(|| format!("peer output '{last}'"))
 }
 
-fn iceoryx2_case(transport: &str, bytes: usize, frames: usize, awake: bool) -> Result<Value> {
-    let name = format!("bench{}-{bytes}-{transport}", std::process::id());
-    let bus = Bus::new(&name, "bench-sender", 0)?;
-    let out = bus.frame_output(bytes)?;
-    let mut child = start_peer(transport, bytes, frames, &name, awake)?;
-    out.refresh();
-    std::thread::sleep(Duration::from_millis(50));
-    // Until the peer has its count: a frame sent before its subscriber was
-    // connected is not delivered, so the sender does not count its sends.
-    for _ in 0..3 * (frames + WARMUP) {
-        if child.try_wait()?.is_some() {
-            break;
-        }
-        let mut sample = out.loan(bytes)?;
-        *sample.user_header_mut() = FrameHeader {
-            stamp: Stamp::new(0, 0, now_ns()),
-            width: bytes as u32,
-            height: 1,
-            intrinsics: [1.0, 1.0, 0.0, 0.0],
-        };
-        out.send(sample)?;
-        std::thread::sleep(GAP);
-    }
-    let result = finish_peer(child);
-    drop(out);
-    drop(bus);
-    WakeBoard::remove(&name);
-    result
-}
+/// The stamp file's size: one page.
+const STAMP_BYTES: usize = 4096;
 
 /// A timestamp in a shared file page: how the bare wake-ups carry the send time.
 struct SharedStamp {
@@ -340,28 +331,11 @@ struct SharedStamp {
 
 impl SharedStamp {
     fn open(path: &str) -> Result<Self> {
-        let file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(path)
-            .with_context(|| format!("stamp file {path}"))?;
-        file.set_len(4096)?;
-        // SAFETY: a shared mapping of a 4096-byte file.
-        let map = unsafe {
-            libc::mmap(
-                std::ptr::null_mut(),
-                4096,
-                libc::PROT_READ | libc::PROT_WRITE,
-                libc::MAP_SHARED,
-                file.as_raw_fd(),
-                0,
-            )
-        };
-        if map == libc::MAP_FAILED {
-            bail!("cannot map {path}: {}", std::io::Error::last_os_error());
-        }
+        let map = lodestar_stage::wake::map_shared_file(
+            std::path::Path::new(path),
+            STAMP_BYTES,
+            "the stamp file",
+        )?;
         Ok(Self { map: map.cast() })
     }
 
@@ -385,161 +359,339 @@ impl SharedStamp {
 impl Drop for SharedStamp {
     fn drop(&mut self) {
         // SAFETY: unmaps what `open` mapped.
-        unsafe { libc::munmap(self.map.cast(), 4096) };
+        unsafe { libc::munmap(self.map.cast(), STAMP_BYTES) };
     }
 }
 
-/// A bare wake-up between two processes, without a frame: `futex` (a slot
-/// of a wake board, as the stages use), `eventfd` or `datagram` (a Unix
-/// datagram socket pair, iceoryx2's event underneath).
-fn os_wake_case(transport: &str, frames: usize) -> Result<Value> {
-    let name = format!("lodestar-bench-wake-{}-{transport}", std::process::id());
-    let stamp_path = format!("/dev/shm/{name}");
-    let stamp = SharedStamp::open(&stamp_path)?;
-    let mut keep: Vec<OwnedFd> = Vec::new();
-    let (peer_name, ring): (String, Box<dyn Fn() -> Result<()>>) = match transport {
-        "futex" => {
-            WakeBoard::remove(&name);
-            let board = WakeBoard::open(&name)?;
-            (
-                stamp_path.clone(),
-                Box::new(move || {
-                    board.ring(1);
-                    Ok(())
-                }),
-            )
-        }
-        "eventfd" => {
-            // SAFETY: a new eventfd, inherited by the peer (no CLOEXEC).
-            let fd = unsafe { libc::eventfd(0, 0) };
-            if fd < 0 {
-                bail!("eventfd: {}", std::io::Error::last_os_error());
-            }
-            // SAFETY: just created, owned here.
-            let fd = unsafe { OwnedFd::from_raw_fd(fd) };
-            let raw = fd.as_raw_fd();
-            keep.push(fd);
-            (
-                format!("{stamp_path},{raw}"),
-                Box::new(move || {
-                    let one = 1u64;
-                    // SAFETY: an 8-byte write to an eventfd.
-                    if unsafe { libc::write(raw, (&one as *const u64).cast(), 8) } != 8 {
-                        bail!("eventfd write: {}", std::io::Error::last_os_error());
+/// One transport under test: the sender's end, its receiver (a peer process
+/// or, for crossbeam, a thread) started and waiting, and the frames sent.
+enum Hop {
+    /// iceoryx2 zero-copy; the peer sleeps on the wake board or on
+    /// iceoryx2's own event.
+    Iceoryx2 {
+        name: String,
+        bytes: usize,
+        // Boxed: the publisher and the node are large beside the others.
+        out: Box<lodestar_stage::bus::FrameOutput>,
+        bus: Box<Bus>,
+        child: std::process::Child,
+    },
+    /// A Unix stream socket; the peer blocks in `read`.
+    Socket {
+        path: PathBuf,
+        stream: UnixStream,
+        buf: Vec<u8>,
+        child: std::process::Child,
+    },
+    /// A bounded crossbeam channel to a thread of this process (the floor).
+    Crossbeam {
+        bytes: usize,
+        tx: crossbeam_channel::Sender<(u64, Box<[u8]>)>,
+        receiver: std::thread::JoinHandle<Value>,
+    },
+    /// A bare wake-up between two processes (no frame): the send time goes
+    /// through a shared page, the wake-up through a futex, eventfd or datagram.
+    Wake {
+        name: String,
+        stamp_path: String,
+        stamp: SharedStamp,
+        ring: Box<dyn Fn() -> Result<()>>,
+        keep: Vec<OwnedFd>,
+        child: std::process::Child,
+    },
+}
+
+impl Hop {
+    /// iceoryx2 with the peer asleep on the wake board (`iceoryx2`) or on
+    /// iceoryx2's event (`iceoryx2-event`), or spinning when `awake`.
+    fn iceoryx2(transport: &str, bytes: usize, frames: usize, awake: bool) -> Result<Self> {
+        let name = format!("bench{}-{bytes}-{transport}", std::process::id());
+        let bus = Bus::new(&name, "bench-sender", 0)?;
+        let out = bus.frame_output(bytes)?;
+        let child = start_peer(transport, bytes, frames, &name, awake)?;
+        out.refresh();
+        std::thread::sleep(Duration::from_millis(50));
+        Ok(Self::Iceoryx2 {
+            name,
+            bytes,
+            out: Box::new(out),
+            bus: Box::new(bus),
+            child,
+        })
+    }
+
+    /// A Unix stream socket to a peer that reads whole frames.
+    fn socket(bytes: usize, frames: usize, awake: bool) -> Result<Self> {
+        let path = std::env::temp_dir().join(format!(
+            "lodestar-bench-{}-{bytes}.sock",
+            std::process::id()
+        ));
+        let _ = std::fs::remove_file(&path);
+        let listener = UnixListener::bind(&path)?;
+        let child = start_peer(
+            "uds",
+            bytes,
+            frames,
+            path.to_str().context("socket path")?,
+            awake,
+        )?;
+        let (stream, _) = listener.accept()?;
+        Ok(Self::Socket {
+            path,
+            stream,
+            buf: vec![7u8; 8 + bytes],
+            child,
+        })
+    }
+
+    /// A crossbeam channel to a receiver thread on core 1.
+    fn crossbeam(bytes: usize, frames: usize, awake: bool) -> Self {
+        let (tx, rx) = crossbeam_channel::bounded::<(u64, Box<[u8]>)>(1);
+        let receiver = std::thread::spawn(move || {
+            pin_thread(1);
+            let mut h = histogram();
+            for i in 0..frames + WARMUP {
+                let received = if awake {
+                    loop {
+                        match rx.try_recv() {
+                            Ok(v) => break Ok(v),
+                            Err(crossbeam_channel::TryRecvError::Empty) => std::hint::spin_loop(),
+                            Err(e) => break Err(e),
+                        }
                     }
-                    Ok(())
-                }),
-            )
-        }
-        "datagram" => {
-            let (mine, theirs) = UnixDatagram::pair()?;
-            let theirs = OwnedFd::from(theirs);
-            // The peer inherits its end: clear close-on-exec.
-            // SAFETY: fcntl on a descriptor owned here.
-            unsafe { libc::fcntl(theirs.as_raw_fd(), libc::F_SETFD, 0) };
-            let raw = theirs.as_raw_fd();
-            keep.push(theirs);
-            (
-                format!("{stamp_path},{raw}"),
-                Box::new(move || {
-                    mine.send(&[1u8; 8])?;
-                    Ok(())
-                }),
-            )
-        }
-        other => bail!("no bare wake-up '{other}'"),
-    };
-    let mut child = start_peer(transport, 8, frames, &peer_name, false)?;
-    std::thread::sleep(Duration::from_millis(50));
-    for _ in 0..frames + WARMUP {
-        if child.try_wait()?.is_some() {
-            break;
-        }
-        stamp.set(now_ns());
-        ring()?;
-        std::thread::sleep(GAP);
-    }
-    let result = finish_peer(child);
-    drop(keep);
-    let _ = std::fs::remove_file(&stamp_path);
-    WakeBoard::remove(&name);
-    result
-}
-
-fn uds_case(bytes: usize, frames: usize, awake: bool) -> Result<Value> {
-    let path = std::env::temp_dir().join(format!(
-        "lodestar-bench-{}-{bytes}.sock",
-        std::process::id()
-    ));
-    let _ = std::fs::remove_file(&path);
-    let listener = UnixListener::bind(&path)?;
-    let child = start_peer(
-        "uds",
-        bytes,
-        frames,
-        path.to_str().context("socket path")?,
-        awake,
-    )?;
-    let (mut stream, _) = listener.accept()?;
-    let mut buf = vec![7u8; 8 + bytes];
-    for _ in 0..frames + WARMUP {
-        buf[..8].copy_from_slice(&now_ns().to_le_bytes());
-        stream.write_all(&buf)?;
-        std::thread::sleep(GAP);
-    }
-    let result = finish_peer(child);
-    let _ = std::fs::remove_file(&path);
-    result
-}
-
-fn crossbeam_case(bytes: usize, frames: usize, awake: bool) -> Result<Value> {
-    let (tx, rx) = crossbeam_channel::bounded::<(u64, Box<[u8]>)>(1);
-    let receiver = std::thread::spawn(move || {
-        pin_thread(1);
-        let mut h = histogram();
-        for i in 0..frames + WARMUP {
-            let received = if awake {
-                loop {
-                    match rx.try_recv() {
-                        Ok(v) => break Ok(v),
-                        Err(crossbeam_channel::TryRecvError::Empty) => std::hint::spin_loop(),
-                        Err(e) => break Err(e),
-                    }
+                } else {
+                    rx.recv()
+                        .map_err(|_| crossbeam_channel::TryRecvError::Disconnected)
+                };
+                let Ok((sent, frame)) = received else { break };
+                let hop = now_ns().saturating_sub(sent);
+                assert_eq!(frame.len(), bytes);
+                if i >= WARMUP {
+                    let _ = h.record(hop.max(1));
                 }
-            } else {
-                rx.recv()
-                    .map_err(|_| crossbeam_channel::TryRecvError::Disconnected)
-            };
-            let Ok((sent, frame)) = received else { break };
-            let hop = now_ns().saturating_sub(sent);
-            assert_eq!(frame.len(), bytes);
-            if i >= WARMUP {
-                let _ = h.record(hop.max(1));
+            }
+            summary(&h)
+        });
+        Self::Crossbeam {
+            bytes,
+            tx,
+            receiver,
+        }
+    }
+
+    /// A bare wake-up between two processes, without a frame: `futex` (a
+    /// slot of a wake board, as the stages use), `eventfd` or `datagram` (a
+    /// Unix datagram socket pair, iceoryx2's event underneath).
+    fn os_wake(transport: &str, frames: usize) -> Result<Self> {
+        let name = format!("lodestar-bench-wake-{}-{transport}", std::process::id());
+        let stamp_path = format!("/dev/shm/{name}");
+        let stamp = SharedStamp::open(&stamp_path)?;
+        let mut keep: Vec<OwnedFd> = Vec::new();
+        let (peer_name, ring): (String, Box<dyn Fn() -> Result<()>>) = match transport {
+            "futex" => {
+                WakeBoard::remove(&name);
+                let board = WakeBoard::open(&name)?;
+                (
+                    stamp_path.clone(),
+                    Box::new(move || {
+                        board.ring(1);
+                        Ok(())
+                    }),
+                )
+            }
+            "eventfd" => {
+                // SAFETY: a new eventfd, inherited by the peer (no CLOEXEC).
+                let fd = unsafe { libc::eventfd(0, 0) };
+                if fd < 0 {
+                    bail!("eventfd: {}", std::io::Error::last_os_error());
+                }
+                // SAFETY: just created, owned here.
+                let fd = unsafe { OwnedFd::from_raw_fd(fd) };
+                let raw = fd.as_raw_fd();
+                keep.push(fd);
+                (
+                    format!("{stamp_path},{raw}"),
+                    Box::new(move || {
+                        let one = 1u64;
+                        // SAFETY: an 8-byte write to an eventfd.
+                        if unsafe { libc::write(raw, (&one as *const u64).cast(), 8) } != 8 {
+                            bail!("eventfd write: {}", std::io::Error::last_os_error());
+                        }
+                        Ok(())
+                    }),
+                )
+            }
+            "datagram" => {
+                let (mine, theirs) = UnixDatagram::pair()?;
+                let theirs = OwnedFd::from(theirs);
+                // The peer inherits its end: clear close-on-exec.
+                // SAFETY: fcntl on a descriptor owned here.
+                unsafe { libc::fcntl(theirs.as_raw_fd(), libc::F_SETFD, 0) };
+                let raw = theirs.as_raw_fd();
+                keep.push(theirs);
+                (
+                    format!("{stamp_path},{raw}"),
+                    Box::new(move || {
+                        mine.send(&[1u8; 8])?;
+                        Ok(())
+                    }),
+                )
+            }
+            other => bail!("no bare wake-up '{other}'"),
+        };
+        let child = start_peer(transport, 8, frames, &peer_name, false)?;
+        std::thread::sleep(Duration::from_millis(50));
+        Ok(Self::Wake {
+            name,
+            stamp_path,
+            stamp,
+            ring,
+            keep,
+            child,
+        })
+    }
+
+    /// Sends one frame (or, for a bare wake-up, one ring), stamped right
+    /// before the send.
+    fn send(&mut self) -> Result<()> {
+        match self {
+            Self::Iceoryx2 { out, bytes, .. } => {
+                let mut sample = out.loan(*bytes)?;
+                *sample.user_header_mut() = FrameHeader {
+                    stamp: Stamp::new(0, 0, now_ns()),
+                    width: *bytes as u32,
+                    height: 1,
+                    intrinsics: [1.0, 1.0, 0.0, 0.0],
+                };
+                out.send(sample)
+            }
+            Self::Socket { stream, buf, .. } => {
+                buf[..8].copy_from_slice(&now_ns().to_le_bytes());
+                Ok(stream.write_all(buf)?)
+            }
+            Self::Crossbeam { tx, bytes, .. } => {
+                let frame = vec![7u8; *bytes].into_boxed_slice();
+                tx.send((now_ns(), frame))
+                    .map_err(|_| anyhow!("the crossbeam receiver is gone"))
+            }
+            Self::Wake { stamp, ring, .. } => {
+                stamp.set(now_ns());
+                ring()
             }
         }
-        summary(&h)
-    });
-    for _ in 0..frames + WARMUP {
-        let frame = vec![7u8; bytes].into_boxed_slice();
-        tx.send((now_ns(), frame))
-            .map_err(|_| anyhow!("receiver gone"))?;
-        std::thread::sleep(GAP);
     }
-    receiver.join().map_err(|_| anyhow!("receiver panicked"))
+
+    /// Whether the receiver has all it waits for after `sent` sends. An
+    /// iceoryx2 frame sent before the peer's subscriber was connected is not
+    /// delivered, so there the peer's exit tells.
+    fn done(&mut self, sent: usize, frames: usize) -> Result<bool> {
+        Ok(match self {
+            Self::Iceoryx2 { child, .. } => {
+                child.try_wait()?.is_some() || sent >= 3 * (frames + WARMUP)
+            }
+            _ => sent >= frames + WARMUP,
+        })
+    }
+
+    /// The receiver's summary of its hops; removes what the case made.
+    fn finish(self) -> Result<Value> {
+        match self {
+            Self::Iceoryx2 {
+                name,
+                out,
+                bus,
+                child,
+                ..
+            } => {
+                let result = finish_peer(child);
+                drop(out);
+                drop(bus);
+                WakeBoard::remove(&name);
+                result
+            }
+            Self::Socket {
+                path,
+                stream,
+                child,
+                ..
+            } => {
+                let result = finish_peer(child);
+                drop(stream);
+                let _ = std::fs::remove_file(&path);
+                result
+            }
+            Self::Crossbeam { tx, receiver, .. } => {
+                drop(tx);
+                receiver
+                    .join()
+                    .map_err(|_| anyhow!("the crossbeam receiver panicked"))
+            }
+            Self::Wake {
+                name,
+                stamp_path,
+                stamp,
+                keep,
+                child,
+                ..
+            } => {
+                let result = finish_peer(child);
+                drop(keep);
+                drop(stamp);
+                let _ = std::fs::remove_file(&stamp_path);
+                WakeBoard::remove(&name);
+                result
+            }
+        }
+    }
 }
 
-/// One transport at one size, asleep and awake: iceoryx2 on the wake board,
-/// the socket, crossbeam and (asleep only) iceoryx2 on its own event.
-fn measure(bytes: usize, frames: usize, awake: bool) -> Result<[Value; 4]> {
+/// Flies `hops` in turn, one send every [`GAP`]: each receiver is asleep
+/// when its frame comes (it waits `GAP` times the number of hops between
+/// two), and a slow stretch of the VM falls on every transport alike, so
+/// their ratios are taken under the same conditions.
+fn interleaved(mut hops: Vec<Hop>, frames: usize) -> Result<Vec<Value>> {
+    let mut sent = vec![0usize; hops.len()];
+    let mut finished = vec![false; hops.len()];
+    while finished.iter().any(|f| !f) {
+        for (i, hop) in hops.iter_mut().enumerate() {
+            if finished[i] {
+                continue;
+            }
+            if hop.done(sent[i], frames)? {
+                finished[i] = true;
+                continue;
+            }
+            hop.send()?;
+            sent[i] += 1;
+            std::thread::sleep(GAP);
+        }
+    }
+    hops.into_iter().map(Hop::finish).collect()
+}
+
+/// One size, receivers asleep, in one interleaved flight: iceoryx2 on the
+/// wake board, the socket, crossbeam and iceoryx2 on its own event.
+fn measure_asleep(bytes: usize, frames: usize) -> Result<[Value; 4]> {
+    let hops = vec![
+        Hop::iceoryx2("iceoryx2", bytes, frames, false)?,
+        Hop::socket(bytes, frames, false)?,
+        Hop::crossbeam(bytes, frames, false),
+        Hop::iceoryx2("iceoryx2-event", bytes, frames, false)?,
+    ];
+    interleaved(hops, frames)?
+        .try_into()
+        .map_err(|_| anyhow!("four hops give four summaries"))
+}
+
+/// One size, receivers spinning: one transport at a time (two spinning
+/// receivers on one core would time each other's slices), no event case.
+fn measure_awake(bytes: usize, frames: usize) -> Result<[Value; 4]> {
+    let one = |hop: Hop| interleaved(vec![hop], frames).map(|mut v| v.remove(0));
     Ok([
-        iceoryx2_case("iceoryx2", bytes, frames, awake)?,
-        uds_case(bytes, frames, awake)?,
-        crossbeam_case(bytes, frames, awake)?,
-        if awake {
-            Value::Null
-        } else {
-            iceoryx2_case("iceoryx2-event", bytes, frames, awake)?
-        },
+        one(Hop::iceoryx2("iceoryx2", bytes, frames, true)?)?,
+        one(Hop::socket(bytes, frames, true)?)?,
+        one(Hop::crossbeam(bytes, frames, true))?,
+        Value::Null,
     ])
 }
 
@@ -554,8 +706,12 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     let f = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
     println!("bare wake-ups between two processes (no frame), receiver asleep:");
     let mut os_wake = serde_json::Map::new();
-    for transport in ["futex", "eventfd", "datagram"] {
-        let v = os_wake_case(transport, args.frames)?;
+    let wakes = ["futex", "eventfd", "datagram"];
+    let hops = wakes
+        .iter()
+        .map(|t| Hop::os_wake(t, args.frames))
+        .collect::<Result<Vec<_>>>()?;
+    for (&transport, v) in wakes.iter().zip(interleaved(hops, args.frames)?) {
         println!(
             "{transport:>9} | p50 {:>7.1} us  p99 {:>7.1} us",
             f(&v, "p50_us"),
@@ -587,7 +743,11 @@ pub fn run(args: &TransportArgs) -> Result<()> {
             "iox2/floor"
         );
         for (i, &bytes) in SIZES.iter().enumerate() {
-            let [iox, uds, xb, event] = measure(bytes, args.frames, awake)?;
+            let [iox, uds, xb, event] = if awake {
+                measure_awake(bytes, args.frames)?
+            } else {
+                measure_asleep(bytes, args.frames)?
+            };
             let ratio = f(&uds, "p50_us") / f(&iox, "p50_us");
             let over_floor = f(&iox, "p50_us") / f(&xb, "p50_us");
             println!(
@@ -627,6 +787,9 @@ pub fn run(args: &TransportArgs) -> Result<()> {
                 json!(f(&uds, "p99_us") / f(&iox, "p99_us")),
             );
             if !awake {
+                for (name, v) in [("iceoryx2", &iox), ("iceoryx2_event", &event)] {
+                    c.insert(format!("{name}_woken_p50_us"), json!(f(v, "woken_p50_us")));
+                }
                 c.insert("iceoryx2_over_floor_p50".into(), json!(over_floor));
                 c.insert(
                     "iceoryx2_event_over_floor_p50".into(),
@@ -637,7 +800,7 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out)?;
     let report = json!({"cases": cases, "os_wake": os_wake,
-        "method": "one-way hop, sender core 0, receiver core 1, 5 ms between frames, CLOCK_MONOTONIC; plain fields: receiver asleep until the frame arrives (iceoryx2: the run's wake board, a futex in shared memory, as the stages sleep; iceoryx2_event: iceoryx2's event in a WaitSet; uds: blocking read; crossbeam: blocking recv between two threads, the floor); *_over_floor_p50: p50 over crossbeam's; *_awake_*: receiver spinning; os_wake: bare wake-ups between two processes without a frame"});
+        "method": "one-way hop, sender core 0, receiver core 1, 5 ms between sends, CLOCK_MONOTONIC; asleep: all transports of a size interleaved frame by frame (likewise the os_wake cases); plain fields: receiver asleep until the frame arrives (iceoryx2: the run's wake board, a futex in shared memory, as the stages sleep; iceoryx2_event: iceoryx2's event in a WaitSet; uds: blocking read; crossbeam: blocking recv between two threads, the floor); *_over_floor_p50: p50 over crossbeam's; *_woken_p50_us: the stamp to the iceoryx2 peer running again after its sleep, before it takes the sample; *_awake_*: receiver spinning; os_wake: bare wake-ups between two processes without a frame"});
     let path = args.out.join("transport.json");
     std::fs::write(&path, serde_json::to_string_pretty(&report)?)?;
     let series = |key: &str, label: &str, color| Series {

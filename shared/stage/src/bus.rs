@@ -400,6 +400,20 @@ struct Waker {
 }
 
 impl Waker {
+    /// Runs `send` between two rings of the board. The ring ahead: a
+    /// sleeping listener's core takes tens of microseconds to run it again,
+    /// and the send is done well within them, so the wake-up no longer
+    /// waits for the send. The ring after it ([`Waker::notify`]) is what
+    /// guarantees that no sample goes unnoticed: a listener that looked
+    /// before the sample was there and went back to sleep is woken by it
+    /// (README, "Wake-ups").
+    fn around(&self, send: impl FnOnce() -> Result<()>) -> Result<()> {
+        self.wake.ring(self.bit);
+        send()?;
+        self.notify();
+        Ok(())
+    }
+
     fn notify(&self) {
         // A missing listener is not an error: nobody may be subscribed yet.
         self.wake.ring(self.bit);
@@ -419,31 +433,33 @@ pub struct Output<T: Message> {
 impl<T: Message> Output<T> {
     /// Stamps `value` with this instance and the publish time, sends it and
     /// wakes the subscribers.
-    pub fn send(&self, mut value: T) -> Result<()> {
-        let sample = in_iceoryx2(|| self.publisher.loan_uninit())
-            .map_err(|e| anyhow!("cannot loan a sample on {}: {e:?}", self.topic.path()))?;
-        let stamp = value.stamp_mut();
-        stamp.instance = self.instance;
-        stamp.publish_ns = now_ns();
-        sample
-            .write_payload(value)
-            .send()
-            .map_err(|e| anyhow!("cannot send on {}: {e:?}", self.topic.path()))?;
-        self.notify();
-        Ok(())
+    pub fn send(&self, value: T) -> Result<()> {
+        self.publish(value, true)
     }
 
     /// Sends `value` exactly as given (no stamping): for tests that inject
     /// malformed messages.
     pub fn send_raw(&self, value: T) -> Result<()> {
+        self.publish(value, false)
+    }
+
+    /// Loans a sample, stamps `value` right before the send when `stamp`,
+    /// and sends it between the waker's rings.
+    fn publish(&self, mut value: T, stamp: bool) -> Result<()> {
         let sample = in_iceoryx2(|| self.publisher.loan_uninit())
             .map_err(|e| anyhow!("cannot loan a sample on {}: {e:?}", self.topic.path()))?;
-        sample
-            .write_payload(value)
-            .send()
-            .map_err(|e| anyhow!("cannot send on {}: {e:?}", self.topic.path()))?;
-        self.notify();
-        Ok(())
+        if stamp {
+            let stamp = value.stamp_mut();
+            stamp.instance = self.instance;
+            stamp.publish_ns = now_ns();
+        }
+        self.waker.around(|| {
+            sample
+                .write_payload(value)
+                .send()
+                .map(|_| ())
+                .map_err(|e| anyhow!("cannot send on {}: {e:?}", self.topic.path()))
+        })
     }
 
     fn notify(&self) {
@@ -591,11 +607,12 @@ impl FrameOutput {
         let header = sample.user_header_mut();
         header.stamp.instance = self.instance;
         header.stamp.publish_ns = now_ns();
-        sample
-            .send()
-            .map_err(|e| anyhow!("cannot send a frame: {e:?}"))?;
-        self.notify();
-        Ok(())
+        self.waker.around(|| {
+            sample
+                .send()
+                .map(|_| ())
+                .map_err(|e| anyhow!("cannot send a frame: {e:?}"))
+        })
     }
 
     fn notify(&self) {

@@ -6,14 +6,19 @@
 //! VM that costs tens of microseconds over a futex wake-up between two
 //! threads (README, "Wake-ups"). Here every process of a run that sleeps for
 //! its inputs claims one slot of the run's wake board (a small file in
-//! `/dev/shm`) and writes there the set of topics that wake it. A publisher,
-//! right after its send, bumps the sequence number of every slot listening
-//! to its topic and issues `FUTEX_WAKE` on it only if its owner sleeps.
+//! `/dev/shm`) and writes there the set of topics that wake it. A publisher
+//! rings its topic twice: right before its send, so that the sleeper's core
+//! is already waking while the sample is written, and right after it, the
+//! ring that guarantees the sample is seen. A ring bumps the sequence number
+//! of every slot listening to the topic and issues `FUTEX_WAKE` on it only
+//! if its owner sleeps.
 //!
 //! No wake-up is lost: the sleeper raises its `sleeping` flag and then
 //! re-reads the sequence before `FUTEX_WAIT` (which itself returns at once
 //! when the word moved), while the publisher bumps the sequence and then
-//! reads the flag, both sequentially consistent.
+//! reads the flag, both sequentially consistent. A listener woken by the
+//! first ring that looks before the sample is there finds nothing, sleeps
+//! again, and is woken by the second.
 
 use std::fs::OpenOptions;
 use std::os::unix::io::AsRawFd;
@@ -81,45 +86,8 @@ impl WakeBoard {
     /// Maps run `run`'s board, creating it if no process of the run has yet.
     pub fn open(run: &str) -> Result<Arc<Self>> {
         let path = board_path(run);
-        let size = std::mem::size_of::<Board>();
-        let file = OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
-            .with_context(|| format!("cannot open the wake board {}", path.display()))?;
-        let len = file.metadata()?.len() as usize;
-        if len == 0 {
-            // Every opener may do this: growing a file fills it with zeros,
-            // the state of a board with no slot claimed.
-            file.set_len(size as u64)
-                .with_context(|| format!("cannot size the wake board {}", path.display()))?;
-        } else if len != size {
-            bail!(
-                "the wake board {} is {len} bytes, not {size}: left by another version of lodestar? Remove it",
-                path.display()
-            );
-        }
-        // SAFETY: a fresh shared mapping of a file of exactly `size` bytes.
-        let map = unsafe {
-            libc::mmap(
-                std::ptr::null_mut(),
-                size,
-                libc::PROT_READ | libc::PROT_WRITE,
-                libc::MAP_SHARED,
-                file.as_raw_fd(),
-                0,
-            )
-        };
-        if map == libc::MAP_FAILED {
-            bail!(
-                "cannot map the wake board {}: {}",
-                path.display(),
-                std::io::Error::last_os_error()
-            );
-        }
-        let board = map as *const Board;
+        let map = map_shared_file(&path, std::mem::size_of::<Board>(), "the wake board")?;
+        let board = map.cast::<Board>().cast_const();
         // SAFETY: mapped above, aligned to a page.
         let magic = unsafe { &(*board).magic };
         match magic.compare_exchange(0, MAGIC, SeqCst, SeqCst) {
@@ -257,6 +225,49 @@ impl Drop for WakeSlot {
         self.board.claimed().fetch_and(!(1 << self.index), SeqCst);
         slot.owner.store(0, SeqCst);
     }
+}
+
+/// Maps `path` shared and writable, `size` bytes, creating it (zero-filled)
+/// if it does not exist; refuses a file of another size, naming `what` it
+/// should be. The caller unmaps it with `munmap(ptr, size)`.
+pub fn map_shared_file(path: &std::path::Path, size: usize, what: &str) -> Result<*mut u8> {
+    let file = OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(path)
+        .with_context(|| format!("cannot open {what} {}", path.display()))?;
+    let len = file.metadata()?.len() as usize;
+    if len == 0 {
+        // Every opener may do this: growing a file fills it with zeros.
+        file.set_len(size as u64)
+            .with_context(|| format!("cannot size {what} {}", path.display()))?;
+    } else if len != size {
+        bail!(
+            "{what} {} is {len} bytes, not {size}: left by another version of lodestar? Remove it",
+            path.display()
+        );
+    }
+    // SAFETY: a fresh shared mapping of a file of exactly `size` bytes.
+    let map = unsafe {
+        libc::mmap(
+            std::ptr::null_mut(),
+            size,
+            libc::PROT_READ | libc::PROT_WRITE,
+            libc::MAP_SHARED,
+            file.as_raw_fd(),
+            0,
+        )
+    };
+    if map == libc::MAP_FAILED {
+        bail!(
+            "cannot map {what} {}: {}",
+            path.display(),
+            std::io::Error::last_os_error()
+        );
+    }
+    Ok(map.cast())
 }
 
 /// `FUTEX_WAIT` on a word in shared memory: returns on a wake, when the
