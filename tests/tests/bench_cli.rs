@@ -115,6 +115,15 @@ fn deadline_study_writes_its_contract() {
         "{c}"
     );
     assert!(c["deadline_misses"].as_u64().is_some(), "{c}");
+    // The machine's own pauses beside the pipeline's: a sleeper above the
+    // stages wakes late by at least nothing and, on a machine that can fly
+    // 10 Hz at all, by less than a period; the VM's stolen time is known
+    // wherever /proc/stat says it.
+    let late = c["machine_late_max_ms"].as_f64().unwrap();
+    assert!((0.0..100.0).contains(&late), "machine_late_max_ms = {late}");
+    if std::fs::read_to_string("/proc/stat").is_ok_and(|s| s.starts_with("cpu ")) {
+        assert!(c["steal_ms"].as_f64().is_some_and(|s| s >= 0.0), "{c}");
+    }
     let rate = v["max_zero_miss_rate_hz"].as_f64().unwrap();
     assert!(rate == 0.0 || rate == 10.0, "max_zero_miss_rate_hz {rate}");
     assert!(v["max_zero_miss_two_period_rate_hz"].as_f64().unwrap() <= rate);

@@ -54,6 +54,74 @@ struct Case {
     hog: bool,
 }
 
+/// The machine's own pauses while a case flies: the steal time the
+/// hypervisor reports for the VM (`/proc/stat`, all cores) and how late a
+/// thread that sleeps in 5 ms steps wakes at worst. A pause of the whole VM
+/// shows in both, and in the pipeline's end-to-end time as well; a stall of
+/// the pipeline's own shows in neither.
+struct MachineMeter {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: std::thread::JoinHandle<u64>,
+    steal_start: Option<u64>,
+}
+
+/// The meter's SCHED_FIFO priority (stages may ask for 1-99; the default
+/// scenario asks for none).
+const METER_PRIORITY: u8 = 95;
+/// The step the meter sleeps.
+const METER_STEP: std::time::Duration = std::time::Duration::from_millis(5);
+
+/// The VM's stolen time so far, in clock ticks (`/proc/stat`'s `cpu` line,
+/// eighth number); `None` where the kernel does not say.
+fn steal_ticks() -> Option<u64> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let cpu = stat.lines().next()?.strip_prefix("cpu ")?;
+    cpu.split_whitespace().nth(7)?.parse().ok()
+}
+
+impl MachineMeter {
+    fn start() -> Self {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = std::sync::Arc::clone(&stop);
+        let thread = std::thread::spawn(move || {
+            // Above every stage (they run on the normal scheduler unless a
+            // scenario says otherwise), so that its lateness is the VM's and
+            // the kernel's, not the pipeline's use of the cores; where
+            // SCHED_FIFO is refused it still runs, and says less.
+            let _ = lodestar_stage::scheduling::apply(
+                "machine meter",
+                lodestar_stage::scheduling::Scheduling::Fifo(METER_PRIORITY),
+            );
+            let mut worst = 0u64;
+            while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+                let before = lodestar_stage::now_ns();
+                std::thread::sleep(METER_STEP);
+                let slept = lodestar_stage::now_ns() - before;
+                worst = worst.max(slept.saturating_sub(METER_STEP.as_nanos() as u64));
+            }
+            worst
+        });
+        Self {
+            stop,
+            thread,
+            steal_start: steal_ticks(),
+        }
+    }
+
+    /// `(steal_ms, late_max_ms)` since the start.
+    fn finish(self) -> (Option<f64>, f64) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let late = self.thread.join().unwrap_or(0);
+        // SAFETY: sysconf has no preconditions.
+        let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+        let steal = match (self.steal_start, steal_ticks()) {
+            (Some(a), Some(b)) => Some(b.saturating_sub(a) as f64 * 1e3 / hz),
+            _ => None,
+        };
+        (steal, late as f64 / 1e6)
+    }
+}
+
 fn start_hog() -> Result<Child> {
     Command::new(std::env::current_exe()?)
         .args(["bench", "hog"])
@@ -134,6 +202,7 @@ pub fn run(args: &DeadlineArgs) -> Result<()> {
             .map(|c| c.to_string())
             .collect::<Vec<_>>()
             .join(",");
+        let meter = MachineMeter::start();
         let report = run_pipeline(
             &[
                 "--scenario".into(),
@@ -147,6 +216,7 @@ pub fn run(args: &DeadlineArgs) -> Result<()> {
             ],
             &dir,
         );
+        let (steal_ms, machine_late_max_ms) = meter.finish();
         if let Some(h) = hog.as_mut() {
             let _ = h.kill();
             let _ = h.wait();
@@ -188,10 +258,15 @@ pub fn run(args: &DeadlineArgs) -> Result<()> {
             "pkf_late_fixes": report["timeliness"]["late_fixes"],
             "pkf_fix_timeouts": report["timeliness"]["fix_timeouts"],
             "fixes": report["accuracy"]["fixes"],
+            // The machine's own pauses over the case (launch and landing
+            // included): the VM's stolen time, and the latest wake-up of a
+            // thread sleeping 5 ms steps.
+            "steal_ms": steal_ms,
+            "machine_late_max_ms": machine_late_max_ms,
             "stages": per_stage,
         });
         println!(
-            "{:<16} {:>5} Hz cores {:<5} hog {:<5} misses {:>4} dropped {:>4} e2e p50 {:>6.1} ms p99 {:>6.1} ms max {:>6.1} ms bounded {} late fixes {} fix timeouts {}",
+            "{:<16} {:>5} Hz cores {:<5} hog {:<5} misses {:>4} dropped {:>4} e2e p50 {:>6.1} ms p99 {:>6.1} ms max {:>6.1} ms bounded {} late fixes {} fix timeouts {} steal {} ms machine late max {:.1} ms",
             case.name,
             case.rate_hz,
             format!("{:?}", case.cores),
@@ -203,7 +278,9 @@ pub fn run(args: &DeadlineArgs) -> Result<()> {
             f(e, "max_us") / 1e3,
             result["latency_bounded"],
             result["pkf_late_fixes"],
-            result["pkf_fix_timeouts"]
+            result["pkf_fix_timeouts"],
+            steal_ms.map_or("-".into(), |s| format!("{s:.0}")),
+            machine_late_max_ms
         );
         if let Some(m) = merge(&dir.join("stages"))?.get("control") {
             curves.push((case.name, m.since_capture.clone()));

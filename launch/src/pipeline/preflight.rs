@@ -38,9 +38,13 @@ pub const MIN_LANDMARKS: usize = 4;
 /// the frame's pixel count for other sizes. The rule: the render must take
 /// at most half the frame period, since the source renders on the same two
 /// cores as the features stage, which costs about as much again (ORB 14-21 ms
-/// a frame, README); at 30 Hz (33 ms) both fit, as measured, and at 50 Hz
-/// (20 ms) they do not.
+/// a frame, README).
 pub const RENDER_P99_MS: f64 = 14.3;
+
+/// The same on the source's two render threads (README: 9.8 ms), which is
+/// what the frame chain waits for when `render_threads` is 2 or more (the
+/// machine has two cores, so more threads do not render faster).
+pub const RENDER_P99_MS_TWO_THREADS: f64 = 9.8;
 
 /// Pixels of the frame [`RENDER_P99_MS`] was measured on.
 const RENDER_PIXELS: f64 = 640.0 * 480.0;
@@ -325,7 +329,12 @@ fn check_replay(config: &PipelineConfig) -> Result<Preflight> {
 pub fn check(config: &PipelineConfig, world: &World, map: &MapDatabase) -> Result<Preflight> {
     let mut p = Preflight {
         frame_period_ms: config.dt * f64::from(config.frame_every) * 1e3,
-        render_ms: RENDER_P99_MS * f64::from(config.camera.width) * f64::from(config.camera.height)
+        render_ms: if config.render_threads >= 2 {
+            RENDER_P99_MS_TWO_THREADS
+        } else {
+            RENDER_P99_MS
+        } * f64::from(config.camera.width)
+            * f64::from(config.camera.height)
             / RENDER_PIXELS,
         paced: config.mode == Mode::Realtime || config.paced,
         ticks: config.ticks,
@@ -336,8 +345,9 @@ pub fn check(config: &PipelineConfig, world: &World, map: &MapDatabase) -> Resul
     }
     if p.paced && p.render_ms > p.frame_period_ms / 2.0 {
         p.errors.push(format!(
-            "dt = {} s with frame_every = {}: a frame every {:.1} ms, but rendering a {}x{} frame takes about {:.1} ms (p99, one thread), more than half the period the frame chain has; raise dt or frame_every, or make the camera smaller",
-            config.dt, config.frame_every, p.frame_period_ms, config.camera.width, config.camera.height, p.render_ms
+            "dt = {} s with frame_every = {}: a frame every {:.1} ms, but rendering a {}x{} frame takes about {:.1} ms (p99, {} render thread{}), more than half the period the frame chain has; raise dt or frame_every, or make the camera smaller",
+            config.dt, config.frame_every, p.frame_period_ms, config.camera.width, config.camera.height, p.render_ms,
+            config.render_threads.min(2), if config.render_threads >= 2 { "s" } else { "" }
         ));
     }
 
