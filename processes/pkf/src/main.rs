@@ -10,21 +10,18 @@
 use std::collections::VecDeque;
 use std::time::Duration;
 
-use anyhow::{ensure, Result};
+use anyhow::{bail, ensure, Result};
 use lodestar_filter::{
     BearingFrame, BearingNoise, ElevationForm, Estimate, Pkf, ShiftEstimate, ShiftPkf, Timeline,
 };
 use lodestar_messages::{EstimateMsg, Fix, FixStatus, Stamp, Tick, MAX_BEARINGS};
-use lodestar_stage::prior::pkf_state;
+use lodestar_stage::prior::{pkf_from_state, pkf_state};
 use lodestar_stage::{
     fill_bearing_frame, main_of, now_ns, Context, Flow, Harness, Input, Mode, Output, Stage,
     TickWindow, Topic,
 };
 use nalgebra::{Matrix3, Matrix6, SMatrix, Vector3, Vector6};
 
-/// Where the hand-over state's shift part (3 + 81 + 9 numbers from 45) ends.
-const SHIFT_STATE_END: usize = 45 + 3 + 81 + 9;
-const _: () = assert!(SHIFT_STATE_END <= lodestar_messages::HANDOVER_STATE_LEN);
 /// Ticks of history kept for late fixes.
 const HISTORY: usize = 64;
 /// Realtime: publish the prediction alone once a fix is this late (fraction of a tick).
@@ -368,46 +365,39 @@ impl Stage for PkfStage {
         let Some(tick) = last_tick else {
             return Ok(()); // the predecessor had not started: start afresh
         };
-        ensure!(
-            state.len() >= 42,
-            "pkf hand-over state has {} numbers, expected at least 42",
-            state.len()
-        );
+        let Some(handover) = pkf_from_state(state, tick) else {
+            bail!(
+                "pkf hand-over state has {} numbers, expected at least 42",
+                state.len()
+            );
+        };
+        let e = &handover.estimate;
         let mut estimate = ShiftEstimate::new(&Estimate {
-            x: Vector6::from_column_slice(&state[..6]),
-            p: Matrix6::from_row_slice(&state[6..42]),
+            x: Vector6::from(e.x),
+            p: Matrix6::from_fn(|i, j| e.p[i][j]),
         });
-        if state.len() >= SHIFT_STATE_END {
-            let shift = &state[45..SHIFT_STATE_END];
-            estimate
-                .x
-                .fixed_rows_mut::<3>(6)
-                .copy_from_slice(&shift[..3]);
-            estimate.p = SMatrix::<f64, 9, 9>::from_row_slice(&shift[3..84]);
-            estimate.level = Matrix3::from_row_slice(&shift[84..93]);
+        if handover.has_shift {
+            estimate.x.fixed_rows_mut::<3>(6).copy_from_slice(&e.shift);
+            estimate.p = SMatrix::<f64, 9, 9>::from_fn(|i, j| e.joint_p[i][j]);
+            estimate.level = Matrix3::from_fn(|i, j| e.shift_level[i][j]);
         }
         ensure!(
             estimate.is_finite(),
             "pkf hand-over state is not finite: {estimate:?}"
         );
         self.timeline = Some(timeline(self.filter, estimate, tick));
-        let waiting = state.len() >= 45 && state[42] == 1.0;
         // Waiting for its fix: that fix is still to be applied here.
-        self.predecessor_served = if waiting {
+        self.predecessor_served = if handover.waiting_capture_ns.is_some() {
             tick.checked_sub(1)
         } else {
             Some(tick)
         };
-        if state.len() >= 45 {
-            if state[42] == 1.0 {
-                self.waiting = Some(Waiting {
-                    tick,
-                    capture_ns: state[43] as u64,
-                    since_ns: now_ns(),
-                });
-            }
-            self.late_fixes = state[44] as u64;
-        }
+        self.waiting = handover.waiting_capture_ns.map(|capture_ns| Waiting {
+            tick,
+            capture_ns,
+            since_ns: now_ns(),
+        });
+        self.late_fixes = e.late_fixes;
         Ok(())
     }
 

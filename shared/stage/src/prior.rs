@@ -86,6 +86,54 @@ pub fn pkf_state(e: &EstimateMsg, waiting_capture_ns: Option<u64>) -> Vec<f64> {
     s
 }
 
+/// Where [`pkf_state`]'s numbers end: the estimate's 42, the wait's 2, the
+/// late-fix count, then the shift (3), the joint covariance (81) and the
+/// shift's level (9).
+pub const PKF_STATE_LEN: usize = 45 + 3 + 81 + 9;
+const _: () = assert!(PKF_STATE_LEN <= lodestar_messages::HANDOVER_STATE_LEN);
+
+/// The PKF's hand-over state read back: the inverse of [`pkf_state`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PkfHandover {
+    /// The estimate, with its late-fix count; its shift, joint covariance
+    /// and level are zero when the state came without them.
+    pub estimate: EstimateMsg,
+    /// Whether the state carried the shift's part (a predecessor of 42 or
+    /// 45 numbers did not: the shift then starts afresh).
+    pub has_shift: bool,
+    /// The capture time of the frame whose fix the predecessor waited for.
+    pub waiting_capture_ns: Option<u64>,
+}
+
+/// Reads a [`pkf_state`] back, at `tick`; `None` with fewer than the
+/// estimate's 42 numbers.
+pub fn pkf_from_state(state: &[f64], tick: u64) -> Option<PkfHandover> {
+    let mut estimate = estimate_from_state(state, tick)?;
+    let mut waiting_capture_ns = None;
+    if state.len() >= 45 {
+        if state[42] == 1.0 {
+            waiting_capture_ns = Some(state[43] as u64);
+        }
+        estimate.late_fixes = state[44] as u64;
+    }
+    let has_shift = state.len() >= PKF_STATE_LEN;
+    if has_shift {
+        let shift = &state[45..PKF_STATE_LEN];
+        estimate.shift.copy_from_slice(&shift[..3]);
+        for i in 0..9 {
+            estimate.joint_p[i].copy_from_slice(&shift[3 + 9 * i..12 + 9 * i]);
+        }
+        for i in 0..3 {
+            estimate.shift_level[i].copy_from_slice(&shift[84 + 3 * i..87 + 3 * i]);
+        }
+    }
+    Some(PkfHandover {
+        estimate,
+        has_shift,
+        waiting_capture_ns,
+    })
+}
+
 /// The inverse of [`estimate_to_state`], at `tick`.
 pub fn estimate_from_state(state: &[f64], tick: u64) -> Option<EstimateMsg> {
     if state.len() < 42 {
@@ -160,5 +208,61 @@ impl Guide {
         if let Some(e) = prior_from_state(state) {
             self.estimate = Some(e);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An estimate whose every number differs.
+    fn estimate() -> EstimateMsg {
+        let mut e = EstimateMsg::default();
+        e.stamp.tick = 7;
+        let mut n = 0.0;
+        let mut next = || {
+            n += 1.25;
+            n
+        };
+        e.x = std::array::from_fn(|_| next());
+        e.p = std::array::from_fn(|_| std::array::from_fn(|_| next()));
+        e.shift = std::array::from_fn(|_| next());
+        e.joint_p = std::array::from_fn(|_| std::array::from_fn(|_| next()));
+        e.shift_level = std::array::from_fn(|_| std::array::from_fn(|_| next()));
+        e.late_fixes = 11;
+        e
+    }
+
+    #[test]
+    fn the_pkf_state_reads_back_as_written() {
+        let e = estimate();
+        for waiting in [None, Some(123_456_789)] {
+            let state = pkf_state(&e, waiting);
+            assert_eq!(state.len(), PKF_STATE_LEN);
+            let back = pkf_from_state(&state, 7).unwrap();
+            assert!(back.has_shift);
+            assert_eq!(back.waiting_capture_ns, waiting);
+            assert_eq!(back.estimate.x, e.x);
+            assert_eq!(back.estimate.p, e.p);
+            assert_eq!(back.estimate.shift, e.shift);
+            assert_eq!(back.estimate.joint_p, e.joint_p);
+            assert_eq!(back.estimate.shift_level, e.shift_level);
+            assert_eq!(back.estimate.late_fixes, 11);
+        }
+    }
+
+    #[test]
+    fn a_state_without_the_shift_reads_back_without_it() {
+        let state = pkf_state(&estimate(), Some(5));
+        let back = pkf_from_state(&state[..45], 7).unwrap();
+        assert!(!back.has_shift);
+        assert_eq!(back.waiting_capture_ns, Some(5));
+        assert_eq!(back.estimate.shift, [0.0; 3]);
+        let bare = pkf_from_state(&state[..42], 7).unwrap();
+        assert_eq!(
+            (bare.waiting_capture_ns, bare.estimate.late_fixes),
+            (None, 0)
+        );
+        assert!(pkf_from_state(&state[..41], 7).is_none());
     }
 }
