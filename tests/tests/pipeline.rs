@@ -105,6 +105,7 @@ fn lockstep_flight_is_accurate_and_unchanged_by_swaps_and_crashes() {
     assert!(num(&r["end_to_end"]["count"]) >= 321.0, "{r}");
     fixes_are_near_their_bound(&a["fix_bound"], num(&a["fixes"]));
     funnel_narrows(&plain.join("trace.csv"));
+    hops_in_order(&plain.join("trace.csv"));
 
     // Swapped: five hand-overs, nothing lost, and the very same flight.
     let s = report(&swapped);
@@ -165,14 +166,24 @@ fn fixes_are_near_their_bound(bound: &Value, fixes: f64) {
     assert!(num(&bound["crb_median_m"]) > 0.0, "{bound}");
 }
 
+/// `trace.csv`'s rows split into fields, with a lookup of a column's index
+/// by name (which panics naming a missing one).
+fn read_trace(trace: &std::path::Path) -> (impl Fn(&str) -> usize, Vec<Vec<String>>) {
+    let text = std::fs::read_to_string(trace).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    let rows = lines
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect();
+    let column = move |name: &str| header.iter().position(|h| h == name).expect(name);
+    (column, rows)
+}
+
 /// The match funnel in `trace.csv` narrows at every step: features, those
 /// with a candidate in the search radius, those passing the ratio test, the
 /// matches, the inliers, the correct inliers.
 fn funnel_narrows(trace: &std::path::Path) {
-    let text = std::fs::read_to_string(trace).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let column = |name: &str| header.iter().position(|h| *h == name).expect(name);
+    let (column, rows) = read_trace(trace);
     let steps = [
         "features",
         "with_candidates",
@@ -181,10 +192,9 @@ fn funnel_narrows(trace: &std::path::Path) {
         "inliers",
         "correct_inliers",
     ]
-    .map(column);
+    .map(&column);
     let mut checked = 0;
-    for line in lines {
-        let row: Vec<&str> = line.split(',').collect();
+    for row in &rows {
         let Some(counts) = steps
             .iter()
             .map(|&i| row[i].parse::<u32>().ok())
@@ -203,6 +213,31 @@ fn funnel_narrows(trace: &std::path::Path) {
         checked += 1;
     }
     assert!(checked > 200, "only {checked} fixes with a funnel");
+}
+
+/// The hop times in `trace.csv` follow the chain: in lockstep the pkf waits
+/// for its tick's fix, so each tick's matches, fix, estimate and command go
+/// out in that order after the frame's capture.
+fn hops_in_order(trace: &std::path::Path) {
+    let (column, rows) = read_trace(trace);
+    let hops = ["matches_ms", "fix_ms", "estimate_ms", "command_ms"].map(&column);
+    let mut checked = 0;
+    for row in &rows {
+        let Some(times) = hops
+            .iter()
+            .map(|&i| row[i].parse::<f64>().ok())
+            .collect::<Option<Vec<f64>>>()
+        else {
+            continue; // a tick without a frame
+        };
+        assert!(
+            times[0] > 0.0 && times.windows(2).all(|w| w[0] <= w[1]),
+            "hops out of order at tick {}: {times:?} ms",
+            row[0]
+        );
+        checked += 1;
+    }
+    assert!(checked > 200, "only {checked} ticks with every hop");
 }
 
 /// Opens publishers on the run's services and sends one malformed message to

@@ -47,6 +47,15 @@ pub struct TickRecord {
     pub commanded: bool,
     /// Capture to command publish, ns.
     pub e2e_ns: Option<u64>,
+    /// Capture to the publish of this tick's matches, fix and estimate, ns
+    /// (the first of each): with `e2e_ns`, which hop a slow tick lost its
+    /// time in.
+    pub hops_ns: [Option<u64>; 3],
+}
+
+/// Capture to publish of a stage's output, ns.
+fn since_capture(stamp: &lodestar_messages::Stamp) -> u64 {
+    stamp.publish_ns.saturating_sub(stamp.capture_ns)
 }
 
 /// A reprojection error at the true pose under this, px, makes a match correct
@@ -122,17 +131,15 @@ impl Trace {
     pub fn matches(&mut self, m: &Matches) {
         let tick = m.stamp.tick;
         self.last_matches_tick = newer(self.last_matches_tick, tick);
-        self.ticks
-            .entry(tick)
-            .or_default()
-            .funnel
-            .get_or_insert(Funnel {
-                features: m.features,
-                predicted: m.predicted_landmarks,
-                with_candidates: m.with_candidates,
-                ratio_passed: m.ratio_passed,
-                scale: m.detection_scale,
-            });
+        let r = self.ticks.entry(tick).or_default();
+        r.hops_ns[0].get_or_insert(since_capture(&m.stamp));
+        r.funnel.get_or_insert(Funnel {
+            features: m.features,
+            predicted: m.predicted_landmarks,
+            with_candidates: m.with_candidates,
+            ratio_passed: m.ratio_passed,
+            scale: m.detection_scale,
+        });
         if self.camera.is_none() || self.no_truth {
             return;
         }
@@ -189,6 +196,7 @@ impl Trace {
     /// Records a fix (the first one of its tick counts).
     pub fn fix(&mut self, f: &Fix) {
         let r = self.ticks.entry(f.stamp.tick).or_default();
+        r.hops_ns[1].get_or_insert(since_capture(&f.stamp));
         if r.fix.is_none() {
             r.fix = Some((f.status, f.centre));
             r.fix_counts = (f.matches, f.inliers);
@@ -205,6 +213,7 @@ impl Trace {
     /// Records an estimate.
     pub fn estimate(&mut self, e: &EstimateMsg) {
         let r = self.ticks.entry(e.stamp.tick).or_default();
+        r.hops_ns[2].get_or_insert(since_capture(&e.stamp));
         let p = std::array::from_fn(|i| std::array::from_fn(|j| e.p[i][j]));
         r.estimate = Some((e.x, p));
         if self
@@ -219,8 +228,7 @@ impl Trace {
     pub fn command(&mut self, c: &Command) {
         let r = self.ticks.entry(c.stamp.tick).or_default();
         r.commanded = true;
-        r.e2e_ns
-            .get_or_insert(c.stamp.publish_ns.saturating_sub(c.stamp.capture_ns));
+        r.e2e_ns.get_or_insert(since_capture(&c.stamp));
         if self
             .last_command
             .is_none_or(|l| c.stamp.tick >= l.stamp.tick)
@@ -269,12 +277,14 @@ impl Trace {
     pub fn write_csv(&self, path: &std::path::Path) -> std::io::Result<()> {
         use std::fmt::Write as _;
         let mut out = String::from(
-            "tick,x,y,z,vx,vy,vz,ref_x,ref_y,ref_z,est_x,est_y,est_z,est_vx,est_vy,est_vz,pxx,pyy,pzz,fix_status,fix_x,fix_y,fix_z,fix_sx,fix_sy,fix_sz,matches,inliers,crb_sx,crb_sy,crb_sz,crb_pixel_sigma,features,predicted_landmarks,with_candidates,ratio_passed,detection_scale,gated,correct_matches,correct_inliers\n",
+            "tick,x,y,z,vx,vy,vz,ref_x,ref_y,ref_z,est_x,est_y,est_z,est_vx,est_vy,est_vz,pxx,pyy,pzz,fix_status,fix_x,fix_y,fix_z,fix_sx,fix_sy,fix_sz,matches,inliers,crb_sx,crb_sy,crb_sz,crb_pixel_sigma,features,predicted_landmarks,with_candidates,ratio_passed,detection_scale,gated,correct_matches,correct_inliers,matches_ms,fix_ms,estimate_ms,command_ms\n",
         );
         // Shortest text that reads back to the same f64: the trace is exact,
         // so two flights compare bit for bit.
         let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v}"));
         let u = |v: Option<u32>| v.map_or(String::new(), |v| v.to_string());
+        // Latencies to the microsecond.
+        let ms = |v: Option<u64>| v.map_or(String::new(), |v| format!("{:.3}", v as f64 / 1e6));
         for (k, r) in &self.ticks {
             let t = r.truth;
             let e = r.estimate;
@@ -283,7 +293,7 @@ impl Trace {
             let bound_sigma = |i: usize| b.map(|b| b.0[(i, i)].max(0.0).sqrt());
             let _ = writeln!(
                 out,
-                "{k},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{:.3},{:.3},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+                "{k},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{:.3},{:.3},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
                 opt(t.map(|t| t[0])), opt(t.map(|t| t[1])), opt(t.map(|t| t[2])),
                 opt(t.map(|t| t[3])), opt(t.map(|t| t[4])), opt(t.map(|t| t[5])),
                 opt(r.reference.map(|p| p[0])), opt(r.reference.map(|p| p[1])), opt(r.reference.map(|p| p[2])),
@@ -300,6 +310,7 @@ impl Trace {
                 u(r.funnel.map(|f| f.with_candidates)), u(r.funnel.map(|f| f.ratio_passed)),
                 opt(r.funnel.map(|f| f.scale)), r.gated,
                 u(r.correct.map(|c| c.0)), u(r.correct.map(|c| c.1)),
+                ms(r.hops_ns[0]), ms(r.hops_ns[1]), ms(r.hops_ns[2]), ms(r.e2e_ns),
             );
         }
         std::fs::write(path, out)
