@@ -107,17 +107,27 @@ fn whole_route_is_honest_on_every_axis_at_two_seeds() {
             serde_json::from_str(&std::fs::read_to_string(out.join("fix_noise.json")).unwrap())
                 .unwrap();
         let model = &fit["fix_noise"];
-        let shipped = [
-            (1.198, &model["white_scale"], 0.1),
-            (0.901, &model["persistent_scale"][0], 0.25),
-            (0.938, &model["persistent_scale"][1], 0.25),
-            (0.919, &model["persistent_scale"][2], 0.25),
-            (2.63, &model["time_constant_s"][0], 0.5),
-            (3.30, &model["time_constant_s"][1], 0.5),
-            (2.99, &model["time_constant_s"][2], 0.5),
-        ];
-        for (want, got, tolerance) in shipped {
-            let got = num(got);
+        // The model the flight flew with: the scenario's default, as the
+        // run resolved it.
+        let config: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join(format!("seed-{seed}/pipeline.json"))).unwrap(),
+        )
+        .unwrap();
+        let flown = &config["fix_noise"];
+        let mut shipped = vec![("white_scale", 0, 0.1)];
+        for axis in 0..3 {
+            shipped.push(("persistent_scale", axis, 0.25));
+            shipped.push(("time_constant_s", axis, 0.5));
+        }
+        for (key, axis, tolerance) in shipped {
+            let pick = |v: &serde_json::Value| {
+                num(if v[key].is_array() {
+                    &v[key][axis]
+                } else {
+                    &v[key]
+                })
+            };
+            let (want, got) = (pick(flown), pick(model));
             assert!(
                 (got / want - 1.0).abs() <= tolerance,
                 "seed {seed}: measured {got}, shipped {want}: {fit}"

@@ -14,7 +14,7 @@
 
 mod common;
 
-use common::{camera, orb_world_and_map, pose_and_prior, spec, AREA};
+use common::{camera, guided_matches, orb_world_and_map, pose_and_prior, spec, AREA};
 use lodestar_features::{Detector, DetectorKind};
 use lodestar_geometry::{estimate_pose, PoseOptions};
 use lodestar_mapdb::{
@@ -39,17 +39,7 @@ fn rendered_frames_give_fixes_at_the_nominal_altitude() {
     for _ in 0..frames {
         let (truth, prior) = pose_and_prior(&world, &mut rng, 2.0);
         renderer.render(&truth, &mut frame).unwrap();
-        let found = frame_correspondences(
-            &mut detector,
-            &map,
-            &camera,
-            &frame,
-            (640, 480),
-            Some(&prior),
-            heights,
-            &FrameMatchOptions::default(),
-        )
-        .unwrap();
+        let found = guided_matches(&mut detector, &map, &frame, &prior, heights);
         let (pixels, points) = pixels_and_points(&found.correspondences);
         if let Ok(fix) = estimate_pose(&camera, &pixels, &points, &PoseOptions::default(), None) {
             let e = fix.pose.centre_distance_to(&truth);

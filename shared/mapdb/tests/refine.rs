@@ -10,10 +10,9 @@
 
 mod common;
 
-use common::{camera, orb_world_and_map, pose_and_prior};
+use common::{camera, guided_matches, orb_world_and_map, pose_and_prior};
 use lodestar_features::{Detector, DetectorKind};
 use lodestar_mapdb::refine::{GrayImage, PatchRefiner, RefineOptions};
-use lodestar_mapdb::{frame_correspondences, FrameMatchOptions};
 use lodestar_render::FrameRenderer;
 use lodestar_synthetic::rng_for;
 
@@ -37,17 +36,7 @@ fn refined_landmarks_are_nearer_the_ground_their_pixels_see() {
     for _ in 0..10 {
         let (truth, prior) = pose_and_prior(&world, &mut rng, 2.0);
         renderer.render(&truth, &mut frame).unwrap();
-        let found = frame_correspondences(
-            &mut detector,
-            &map,
-            &camera,
-            &frame,
-            (640, 480),
-            Some(&prior),
-            world.height_range(),
-            &FrameMatchOptions::default(),
-        )
-        .unwrap();
+        let found = guided_matches(&mut detector, &map, &frame, &prior, world.height_range());
         let image = GrayImage {
             data: &frame,
             width: 640,

@@ -1,10 +1,13 @@
 //! What the map tests share: a part of the default world, its observation
-//! area, and a camera pose with the filter's prediction of it.
+//! area, a camera pose with the filter's prediction of it, and a rendered
+//! frame's matches guided by that prediction.
 
-use lodestar_features::DetectorKind;
+use lodestar_features::{Detector, DetectorKind};
 use lodestar_geometry::PinholeCamera;
 use lodestar_geometry::{CameraPose, PosePrior};
-use lodestar_mapdb::{Area, BuildOptions, MapDatabase};
+use lodestar_mapdb::{
+    frame_correspondences, Area, BuildOptions, FrameMatchOptions, FrameMatches, MapDatabase,
+};
 use lodestar_synthetic::normal3;
 use lodestar_world::generate::{generate_world, WorldSpec};
 use lodestar_world::World;
@@ -72,4 +75,26 @@ pub fn orb_world_and_map() -> (World, MapDatabase) {
 /// The default scenario's 640 x 480 camera.
 pub fn camera() -> PinholeCamera {
     PinholeCamera::new(554.0, 554.0, 320.0, 240.0)
+}
+
+/// The matches of a 640 x 480 `frame` from [`camera`] against `map`, guided
+/// by `prior` with the default options, over terrain between `heights`.
+pub fn guided_matches(
+    detector: &mut Detector,
+    map: &MapDatabase,
+    frame: &[u8],
+    prior: &PosePrior,
+    heights: (f64, f64),
+) -> FrameMatches {
+    frame_correspondences(
+        detector,
+        map,
+        &camera(),
+        frame,
+        (640, 480),
+        Some(prior),
+        heights,
+        &FrameMatchOptions::default(),
+    )
+    .unwrap()
 }
