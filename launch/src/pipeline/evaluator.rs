@@ -342,12 +342,19 @@ impl Trace {
     /// The report's `accuracy` block: errors of the estimate against the
     /// truth over the whole flight and over the observation areas, tracking
     /// error against the reference, ANEES (position NEES / 3), the NEES of
-    /// each axis alone (`e_i² / P_ii`, 1 when honest) and fixes.
+    /// each axis alone (`e_i² / P_ii`, 1 when honest), the 95% bounds an
+    /// honest filter's ANEES and per-axis NEES keep over a flight of this
+    /// length and correlation (`anees_bounds95`, `nees_per_axis_bounds95`,
+    /// from `nees_correlation_ticks`, the NEES's integrated autocorrelation
+    /// time) and fixes.
     pub fn accuracy(&self, areas: &[[f64; 4]]) -> Value {
         let (mut sq, mut n, mut sq_obs, mut n_obs, mut max_err) =
             (0.0, 0usize, 0.0, 0usize, 0.0f64);
         let (mut nees, mut n_nees) = (0.0, 0usize);
         let mut estimate_axis_nees = [0.0; 3];
+        // The NEES tick by tick, whole and per axis: their correlation in
+        // time sets how far an honest flight's averages may stray from 1.
+        let mut nees_series: [Vec<f64>; 4] = Default::default();
         let (mut track_sq, mut n_track) = (0.0, 0usize);
         let mut fixes = 0u64;
         let mut fix_errors = Vec::new();
@@ -395,8 +402,11 @@ impl Trace {
                 if m.is_finite() {
                     nees += m;
                     n_nees += 1;
+                    nees_series[3].push(m / 3.0);
                     for (i, n) in estimate_axis_nees.iter_mut().enumerate() {
-                        *n += e[i] * e[i] / cov[(i, i)];
+                        let axis = e[i] * e[i] / cov[(i, i)];
+                        *n += axis;
+                        nees_series[i].push(axis);
                     }
                 }
             }
@@ -418,6 +428,15 @@ impl Trace {
                 s / n_nees as f64
             })
         });
+        // 95% bounds of an honest flight's ANEES and per-axis NEES over this
+        // flight's length and correlation (lodestar_stats::consistency).
+        let bounds_of = |series: &[f64], dof: usize| {
+            let tau = lodestar_stats::integrated_autocorrelation_time(series);
+            let (lo, hi) = lodestar_stats::nees_mean_bounds95(series.len(), tau, dof);
+            (finite(tau), [finite(lo), finite(hi)])
+        };
+        let (nees_tau, anees_bounds) = bounds_of(&nees_series[3], 3);
+        let axis_bounds: Vec<_> = (0..3).map(|i| bounds_of(&nees_series[i], 1).1).collect();
         json!({
             "position_rmse_m": finite(rms(sq, n)),
             "position_rmse_observed_m": finite(rms(sq_obs, n_obs)),
@@ -425,6 +444,9 @@ impl Trace {
             "tracking_rmse_m": finite(rms(track_sq, n_track)),
             "anees": finite(if n_nees == 0 { f64::NAN } else { nees / n_nees as f64 / 3.0 }),
             "nees_per_axis": estimate_axis_nees,
+            "anees_bounds95": anees_bounds,
+            "nees_per_axis_bounds95": axis_bounds,
+            "nees_correlation_ticks": nees_tau,
             "fixes": fixes,
             "estimated_ticks": n,
             "observed_ticks": n_obs,

@@ -315,7 +315,7 @@ pub fn table(report: &Value) -> String {
     out += &row("e2e", &report["end_to_end"]);
     let a = &report["accuracy"];
     out += &format!(
-        "{} frames, {} fixes, {} lost; position RMSE {:.2} m ({:.2} m over the areas), max {:.1} m, tracking RMSE {:.1} m, ANEES {:.2}; {} swaps, {} restarts",
+        "{} frames, {} fixes, {} lost; position RMSE {:.2} m ({:.2} m over the areas), max {:.1} m, tracking RMSE {:.1} m, ANEES {:.2} (an honest filter's 95%: {:.2}-{:.2}); {} swaps, {} restarts",
         report["frames"],
         a["fixes"],
         report["lost_frames"],
@@ -324,6 +324,8 @@ pub fn table(report: &Value) -> String {
         a["max_position_error_m"].as_f64().unwrap_or(f64::NAN),
         a["tracking_rmse_m"].as_f64().unwrap_or(f64::NAN),
         a["anees"].as_f64().unwrap_or(f64::NAN),
+        a["anees_bounds95"][0].as_f64().unwrap_or(f64::NAN),
+        a["anees_bounds95"][1].as_f64().unwrap_or(f64::NAN),
         report["swaps"].as_array().map_or(0, Vec::len),
         report["restarts"].as_array().map_or(0, Vec::len),
     );

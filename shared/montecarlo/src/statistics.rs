@@ -26,11 +26,8 @@ pub fn mean_with_ci95(samples: &[Vector3<f64>]) -> (Vector3<f64>, [(f64, f64); 3
 /// error, normalised by `dof` (Bar-Shalom, Li and Kirubarajan, sec. 5.4):
 /// `N dof ANEES ~ χ²(N dof)`.
 pub fn anees_bounds95(runs: usize, dof: usize) -> (f64, f64) {
-    let n = (runs * dof) as f64;
-    (
-        lodestar_stats::chi2_quantile(0.025, n) / n,
-        lodestar_stats::chi2_quantile(0.975, n) / n,
-    )
+    // Independent runs: one sample each.
+    lodestar_stats::nees_mean_bounds95(runs, 1.0, dof)
 }
 
 #[cfg(test)]

@@ -7,7 +7,12 @@
 //! (series for `x < a + 1`, Lentz continued fraction otherwise, as in
 //! Numerical Recipes ch. 6.2), inverted by safeguarded bisection. That is
 //! accurate to 1e-10 relative over the range we use and has no dependencies.
+//! [`consistency`] turns them into the bounds of one flight's ANEES, whose
+//! samples are correlated in time.
 #![deny(missing_docs)]
+
+pub mod consistency;
+pub use consistency::{integrated_autocorrelation_time, nees_mean_bounds95};
 
 /// Natural log of the gamma function for `x > 0` (Lanczos, g = 7, n = 9).
 pub fn ln_gamma(x: f64) -> f64 {
