@@ -151,6 +151,35 @@ fn late_fixes_are_predicted_through_and_a_killed_source_catches_up() {
         r["stages"]["features"]["scheduling"],
         serde_json::json!(["other"])
     );
+    // A stage on SCHED_FIFO locks its memory where it may, and then takes
+    // no page fault in its steady-state steps but where it maps a restarted
+    // publisher's shared memory (the lock populates the new mapping, a few
+    // pages, counted as faults: at most one step per restart). In lockstep,
+    // unlocked, the same stages fault in 10-40 steps of a minute, iceoryx2's
+    // shared memory touched afresh. Where it may not lock, its record says
+    // why.
+    for stage in ["ransac", "pkf", "control"] {
+        let path = out.join("stages").join(format!("{stage}-0.json"));
+        let record: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let extra = &record["extra"];
+        let memory = extra["memory"].as_str().expect("memory");
+        let faults = &extra["page_faults"];
+        if r["stages"][stage]["scheduling"][0]
+            .as_str()
+            .is_some_and(|g| g.starts_with("fifo"))
+            && memory == "locked"
+        {
+            assert!(num(&faults["steps"]) > 0.0, "{stage}: {faults}");
+            assert_eq!(num(&faults["major_total"]), 0.0, "{stage}: {faults}");
+            assert!(
+                num(&faults["steps_faulting"]) <= restarts.len() as f64,
+                "{stage}: {faults}"
+            );
+        } else {
+            assert!(memory.starts_with("not locked ("), "{stage}: {memory}");
+        }
+    }
     // And the flight stayed on course: the whole-route lockstep bound of
     // the pipeline test (12 m, 1.5x the 8.4 m measured there).
     assert!(

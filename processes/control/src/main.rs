@@ -28,7 +28,7 @@ struct Control {
 impl Control {
     fn new(h: &mut Harness) -> Result<Self> {
         let config = h.config().clone();
-        h.wake_on(&Topic::Estimates)?;
+        h.wake_on(&Topic::Estimates);
         let bus = h.bus();
         Ok(Self {
             controller: TrackingController {

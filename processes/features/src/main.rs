@@ -137,8 +137,8 @@ impl Features {
         if columns * rows > 1 && matches!(kind.in_flight(), DetectorKind::Orb) {
             detector = detector.with_spread(Grid { columns, rows })?;
         }
-        h.wake_on(&Topic::Frames)?;
-        h.wake_on(&Topic::Estimates)?;
+        h.wake_on(&Topic::Frames);
+        h.wake_on(&Topic::Estimates);
         let bus = h.bus();
         // Buffers sized for the flight's frames and the map, so the loop never grows them.
         let map_family = map.family();

@@ -101,7 +101,7 @@ impl Bridge {
             Topic::Truth,
             Topic::Stats,
         ] {
-            h.wake_on(&t)?;
+            h.wake_on(&t);
         }
         let settings = SinkSettings {
             address: address.clone(),

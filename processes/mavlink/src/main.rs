@@ -45,8 +45,8 @@ impl Bridge {
             .clone()
             .context("pipeline config has no [mavlink] section")?;
         let geo = lodestar_world::World::geo_frame_of(&config.world)?;
-        h.wake_on(&Topic::Estimates)?;
-        h.wake_on(&Topic::Fixes)?;
+        h.wake_on(&Topic::Estimates);
+        h.wake_on(&Topic::Fixes);
         let bus = h.bus();
         let link = Link::open(
             &settings.address,

@@ -44,8 +44,8 @@ struct Ransac {
 impl Ransac {
     fn new(h: &mut Harness) -> Result<Self> {
         let c = h.config().camera;
-        h.wake_on(&Topic::Matches)?;
-        h.wake_on(&Topic::Estimates)?;
+        h.wake_on(&Topic::Matches);
+        h.wake_on(&Topic::Estimates);
         let frame_every = h.config().frame_every;
         let bus = h.bus();
         Ok(Self {

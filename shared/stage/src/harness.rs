@@ -29,6 +29,7 @@ use crate::allocations::{self, StepAllocations};
 use crate::bus::{Bus, Input, Output, Topic};
 use crate::clock::now_ns;
 use crate::config::PipelineConfig;
+use crate::faults::{self, StepFaults};
 use crate::metrics::{Metrics, RecordWriter};
 use crate::scheduling::{self, Scheduling, HELPER_NICE};
 use crate::wake::WakeSlot;
@@ -113,6 +114,8 @@ pub struct Harness {
     standby: bool,
     /// The scheduling class the process got ([`crate::scheduling`]), for its record.
     scheduling: String,
+    /// Whether its memory is locked ([`crate::faults::lock_memory`]), for its record.
+    memory: String,
 }
 
 /// How process `name` asks to be scheduled in a run of `config`: the
@@ -138,7 +141,9 @@ fn scheduling_of(name: &str, config: &PipelineConfig) -> Option<Scheduling> {
 fn with_harness(
     extra: serde_json::Value,
     scheduling: &str,
+    memory: &str,
     steps: &StepAllocations,
+    faults: &StepFaults,
 ) -> serde_json::Value {
     let mut extra = match extra {
         serde_json::Value::Object(m) => m,
@@ -150,9 +155,14 @@ fn with_harness(
         }
     };
     extra.insert("scheduling".into(), scheduling.into());
+    extra.insert("memory".into(), memory.into());
     extra.insert(
         "allocations".into(),
         serde_json::to_value(steps).unwrap_or_default(),
+    );
+    extra.insert(
+        "page_faults".into(),
+        serde_json::to_value(faults).unwrap_or_default(),
     );
     serde_json::Value::Object(extra)
 }
@@ -168,6 +178,12 @@ impl Harness {
         let scheduling = match scheduling_of(name, &config) {
             Some(wanted) => scheduling::apply(&format!("lodestar-{name}"), wanted),
             None => "other (lockstep)".into(),
+        };
+        // A real-time stage must not wait for a page either.
+        let memory = if scheduling.starts_with("fifo") {
+            faults::lock_memory(&format!("lodestar-{name}"))
+        } else {
+            "not locked (normal scheduler)".into()
         };
         let bus = Bus::new(&config.run, name, args.instance)?;
         let metrics = Metrics::new(name, args.instance, config.tick_ns());
@@ -194,6 +210,7 @@ impl Harness {
             stats,
             standby: args.standby,
             scheduling,
+            memory,
         })
     }
 
@@ -213,9 +230,8 @@ impl Harness {
     }
 
     /// Wakes the loop whenever `topic` gets a sample.
-    pub fn wake_on(&mut self, topic: &Topic) -> Result<()> {
+    pub fn wake_on(&mut self, topic: &Topic) {
         self.input_topics |= topic.wake_bit();
-        Ok(())
     }
 
     /// Runs `stage` until it finishes, is asked to leave, or a signal arrives.
@@ -233,6 +249,7 @@ impl Harness {
             stats,
             mut standby,
             scheduling,
+            memory,
         } = self;
         let me = bus.instance();
         // In standby only the request and hand-over topics wake the process
@@ -252,6 +269,7 @@ impl Harness {
         let mut since = wake.sequence();
         let mut step_allocations = StepAllocations::default();
         step_allocations.probe();
+        let mut step_faults = StepFaults::default();
         let outcome: Result<()> = loop {
             let now = now_ns();
             let mut wait_ns = housekeeping_at.saturating_sub(now);
@@ -327,7 +345,13 @@ impl Harness {
                     allocations::this_thread_in_iceoryx2(),
                     allocations::whole_process(),
                 );
+                let faults_before = faults::this_thread();
                 let flow = stage.step(&mut ctx);
+                let faults_after = faults::this_thread();
+                step_faults.record(
+                    faults_after.0 - faults_before.0,
+                    faults_after.1 - faults_before.1,
+                );
                 step_allocations.record(
                     allocations::this_thread() - before.0,
                     allocations::this_thread_in_iceoryx2() - before.1,
@@ -351,7 +375,13 @@ impl Harness {
                 if ever_active {
                     writer.offer(
                         &metrics,
-                        with_harness(stage.extra(), &scheduling, &step_allocations),
+                        with_harness(
+                            stage.extra(),
+                            &scheduling,
+                            &memory,
+                            &step_allocations,
+                            &step_faults,
+                        ),
                     );
                 }
             }
@@ -362,7 +392,13 @@ impl Harness {
         // A spare that never served has nothing to report.
         if ever_active {
             metrics
-                .record(with_harness(stage.extra(), &scheduling, &step_allocations))
+                .record(with_harness(
+                    stage.extra(),
+                    &scheduling,
+                    &memory,
+                    &step_allocations,
+                    &step_faults,
+                ))
                 .write(&dir)?;
         }
         let _ = stats.send(metrics.snapshot(Role::Leaving));

@@ -8,6 +8,7 @@ pub mod allocations;
 pub mod bus;
 pub mod clock;
 pub mod config;
+pub mod faults;
 pub mod fix;
 pub mod harness;
 pub mod metrics;
