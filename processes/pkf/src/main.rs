@@ -24,7 +24,9 @@ use nalgebra::{Matrix3, Matrix6, SMatrix, Vector3, Vector6};
 
 /// Ticks of history kept for late fixes.
 const HISTORY: usize = 64;
-/// Realtime: publish the prediction alone once a fix is this late (fraction of a tick).
+/// Realtime: publish the prediction alone once a fix is this late (fraction
+/// of a tick after its slot began), leaving the rest of the tick to the
+/// control stage and the source.
 const FIX_WAIT: f64 = 0.8;
 /// Most fixes kept for ticks not yet predicted to. A legitimate early fix is
 /// a tick or two ahead (its tick message is on another service), and only
@@ -38,6 +40,8 @@ struct Waiting {
     tick: u64,
     capture_ns: u64,
     since_ns: u64,
+    /// Realtime: when the prediction goes out if the fix has not come.
+    deadline_ns: u64,
 }
 
 struct PkfStage {
@@ -69,11 +73,15 @@ struct PkfStage {
     predecessor_served: Option<u64>,
     mode: Mode,
     fix_wait_ns: u64,
+    /// A tick, ns.
+    tick_ns: u64,
     late_fixes: u64,
     too_old: u64,
     published_without_fix: u64,
     /// Realtime: estimates published on the prediction alone because the tick's fix was late.
     fix_timeouts: u64,
+    /// Of those, the ones seen only when the next tick came: published then.
+    timeouts_overrun: u64,
     bearings_accepted: u64,
     bearings_rejected: u64,
 }
@@ -105,8 +113,8 @@ impl PkfStage {
             x,
             p: Matrix6::from_diagonal(&sigma.component_mul(&sigma)),
         });
-        h.wake_on(&Topic::Ticks)?;
-        h.wake_on(&Topic::Fixes)?;
+        h.wake_on(&Topic::Ticks);
+        h.wake_on(&Topic::Fixes);
         let bus = h.bus();
         Ok(Self {
             filter,
@@ -127,10 +135,12 @@ impl PkfStage {
             predecessor_served: None,
             mode: config.mode,
             fix_wait_ns: (FIX_WAIT * config.dt * 1e9) as u64,
+            tick_ns: config.tick_ns(),
             late_fixes: 0,
             too_old: 0,
             published_without_fix: 0,
             fix_timeouts: 0,
+            timeouts_overrun: 0,
             bearings_accepted: 0,
             bearings_rejected: 0,
         })
@@ -182,8 +192,37 @@ impl PkfStage {
         Ok(())
     }
 
+    /// When tick `t`'s prediction goes out if its fix has not come:
+    /// [`FIX_WAIT`] of a tick after the tick's slot began (its `due_ns` less
+    /// a tick), so that a tick the source started late still leaves control
+    /// and the source their share of it; from the capture time where there
+    /// is no slot.
+    fn deadline(&self, t: &Tick) -> u64 {
+        let from_capture = t.stamp.capture_ns + self.fix_wait_ns;
+        if t.due_ns == 0 {
+            return from_capture;
+        }
+        from_capture.min(t.due_ns.saturating_sub(self.tick_ns - self.fix_wait_ns))
+    }
+
     fn on_tick(&mut self, ctx: &mut Context, t: &Tick) -> Result<()> {
         let now = now_ns();
+        if let Some(w) = self.waiting.filter(|w| t.stamp.tick > w.tick) {
+            self.waiting = None;
+            if self.mode == Mode::Realtime {
+                // A newer tick while the previous one still waits for its
+                // fix: this process did not run between that tick's
+                // deadline and this tick. Its estimate goes out now, late
+                // but not lost, and before the timeline moves past it.
+                self.fix_timeouts += 1;
+                self.timeouts_overrun += 1;
+                self.publish(ctx, w.tick, w.capture_ns, w.since_ns, false)?;
+            } else {
+                // Lockstep: the source moved on, so that tick's command came
+                // from another instance (a hand-over); nothing to publish.
+                ctx.metrics.dropped(1);
+            }
+        }
         match self.timeline.as_mut() {
             None => self.timeline = Some(timeline(self.filter, self.initial, t.stamp.tick)),
             // Already predicted to: a resend, or history after a hand-over.
@@ -194,15 +233,12 @@ impl PkfStage {
                 }
             }
         }
-        if self.waiting.take().is_some() {
-            // The previous tick's fix never came; its estimate went unpublished.
-            ctx.metrics.dropped(1);
-        }
         if t.has_frame == 1 {
             self.waiting = Some(Waiting {
                 tick: t.stamp.tick,
                 capture_ns: t.stamp.capture_ns,
                 since_ns: now,
+                deadline_ns: self.deadline(t),
             });
         } else {
             self.publish(ctx, t.stamp.tick, t.stamp.capture_ns, now, false)?;
@@ -330,7 +366,7 @@ impl Stage for PkfStage {
         self.early_peak = self.early_peak.max(self.early.len());
         if self.mode == Mode::Realtime {
             if let Some(w) = self.waiting {
-                if now_ns() >= w.capture_ns + self.fix_wait_ns {
+                if now_ns() >= w.deadline_ns {
                     self.waiting = None;
                     self.fix_timeouts += 1;
                     self.publish(ctx, w.tick, w.capture_ns, w.since_ns, false)?;
@@ -342,9 +378,9 @@ impl Stage for PkfStage {
 
     fn timeout(&self, now: u64) -> Option<Duration> {
         match (self.mode, self.waiting) {
-            (Mode::Realtime, Some(w)) => Some(Duration::from_nanos(
-                (w.capture_ns + self.fix_wait_ns).saturating_sub(now),
-            )),
+            (Mode::Realtime, Some(w)) => {
+                Some(Duration::from_nanos(w.deadline_ns.saturating_sub(now)))
+            }
             _ => None,
         }
     }
@@ -392,10 +428,13 @@ impl Stage for PkfStage {
         } else {
             Some(tick)
         };
+        // The hand-over carries the capture time alone: the deadline is
+        // then counted from it.
         self.waiting = handover.waiting_capture_ns.map(|capture_ns| Waiting {
             tick,
             capture_ns,
             since_ns: now_ns(),
+            deadline_ns: capture_ns + self.fix_wait_ns,
         });
         self.late_fixes = e.late_fixes;
         Ok(())
@@ -411,6 +450,7 @@ impl Stage for PkfStage {
             "fixes_too_old": self.too_old,
             "published_without_fix": self.published_without_fix,
             "fix_timeouts": self.fix_timeouts,
+            "fix_timeouts_overrun": self.timeouts_overrun,
             "bearings_accepted": self.bearings_accepted,
             "bearings_rejected": self.bearings_rejected,
             "early_fixes_dropped": self.early_dropped,

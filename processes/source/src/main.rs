@@ -161,7 +161,7 @@ impl Source {
             ),
             None => None,
         };
-        h.wake_on(&Topic::Commands)?;
+        h.wake_on(&Topic::Commands);
         let bus = h.bus();
         Ok(Self {
             flight,
@@ -252,6 +252,7 @@ impl Source {
             stamp,
             applied_accel: applied.into(),
             command_tick: self.held.1.unwrap_or(u64::MAX),
+            due_ns: self.due_ns(),
             has_frame: has_frame as u8,
             deadline_missed: missed as u8,
             _pad: [0; 6],
@@ -352,6 +353,15 @@ impl Source {
         self.publish(ctx, applied, missed, camera_on)
     }
 
+    /// Realtime: when the current tick ends by the wall clock, the deadline
+    /// of its command (the tick message carries it); 0 in lockstep.
+    fn due_ns(&self) -> u64 {
+        match self.mode {
+            Mode::Realtime => self.origin_ns + (self.tick + 1) * self.tick_ns,
+            Mode::Lockstep => 0,
+        }
+    }
+
     fn read_commands(&mut self, ctx: &mut Context) {
         // One sample at a time, not `drain`'s Vec: the loop allocates nothing.
         while let Some(sample) = self.commands.next_valid(ctx.metrics) {
@@ -398,8 +408,7 @@ impl Stage for Source {
                     self.advance(ctx, false)?;
                     self.caught_up += 1;
                 }
-                let due = self.origin_ns + (self.tick + 1) * self.tick_ns;
-                if now >= due {
+                if now >= self.due_ns() {
                     if self.tick + 1 >= self.ticks {
                         return Ok(Flow::Finished);
                     }
@@ -412,10 +421,7 @@ impl Stage for Source {
 
     fn timeout(&self, now: u64) -> Option<Duration> {
         Some(match self.mode {
-            Mode::Realtime => {
-                let due = self.origin_ns + (self.tick + 1) * self.tick_ns;
-                Duration::from_nanos(due.saturating_sub(now))
-            }
+            Mode::Realtime => Duration::from_nanos(self.due_ns().saturating_sub(now)),
             Mode::Lockstep => {
                 let resend = (self.sent_at_ns + RESEND_NS).saturating_sub(now);
                 let slot = (self.origin_ns + (self.tick + 1) * self.tick_ns).saturating_sub(now);

@@ -11,7 +11,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Layout version of every message in this crate; bump it when a layout changes.
-pub const VERSION: u32 = 2;
+pub const VERSION: u32 = 3;
 
 /// Most correspondences one frame's matches message carries.
 pub const MAX_CORRESPONDENCES: usize = 512;
@@ -237,6 +237,10 @@ pub struct Tick {
     pub applied_accel: [f64; 3],
     /// Tick of the command that was applied (`tick - 1` when it arrived in time).
     pub command_tick: u64,
+    /// Realtime: when the source starts the next tick by the wall clock
+    /// (CLOCK_MONOTONIC, ns), the deadline of this tick's command; 0 in
+    /// lockstep, where the next tick waits for the command.
+    pub due_ns: u64,
     /// 1 when a frame is captured at this tick.
     pub has_frame: u8,
     /// 1 when the command of the previous tick missed its deadline.

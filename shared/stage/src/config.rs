@@ -208,10 +208,12 @@ pub struct PipelineConfig {
 }
 
 /// SCHED_FIFO priority of each stage in realtime runs, 1-99 (higher runs
-/// first); 0, the default, keeps a stage on the normal scheduler. With only
-/// the pipeline on the machine it bought nothing (the Sentinel-2 route,
-/// README); it is for a machine where other work competes for the cores.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+/// first); 0 keeps a stage on the normal scheduler. By default the three
+/// short stages of the tick's deadline (ransac, pkf, control: under 10 ms a
+/// tick together) preempt the two long ones (source and features, on the
+/// normal scheduler), so that the estimate and the command go out on time
+/// while the frame chain keeps both cores busy (README, "Deadline study").
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct StagePriorities {
     /// Frames and the tick clock.
@@ -224,6 +226,18 @@ pub struct StagePriorities {
     pub pkf: u8,
     /// The command.
     pub control: u8,
+}
+
+impl Default for StagePriorities {
+    fn default() -> Self {
+        Self {
+            source: 0,
+            features: 0,
+            ransac: 50,
+            pkf: 60,
+            control: 60,
+        }
+    }
 }
 
 impl StagePriorities {

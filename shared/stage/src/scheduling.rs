@@ -5,10 +5,12 @@
 //! inherit it: the MAVLink bridge at SCHED_FIFO (`[mavlink]
 //! realtime_priority`: its estimate goes out the moment it is published),
 //! the Foxglove bridge at nice +[`HELPER_NICE`] (its work can wait), and each
-//! stage at the SCHED_FIFO priority `[scheduling]` gives it, by default none
-//! (with only the pipeline on the cores it bought nothing; it is for a
-//! machine where other work competes). Lockstep runs keep the normal
-//! scheduler: nothing there is late.
+//! stage at the SCHED_FIFO priority `[scheduling]` gives it: by default the
+//! short stages of the tick's deadline (ransac 50, pkf 60, control 60) above
+//! the long ones (source and features, on the normal scheduler), so that a
+//! frame chain that keeps both cores busy cannot hold back the estimate the
+//! PKF publishes at 0.8 of the tick (crate::config::StagePriorities).
+//! Lockstep runs keep the normal scheduler: nothing there is late.
 //!
 //! Without the privilege (CAP_SYS_NICE or an `RLIMIT_RTPRIO` of at least the
 //! priority) the request is refused; the process says so on stderr and runs
