@@ -179,6 +179,12 @@ fn read_trace(trace: &std::path::Path) -> (impl Fn(&str) -> usize, Vec<Vec<Strin
     (column, rows)
 }
 
+/// The cells of `columns` in `row` parsed as `T`; `None` if any is empty
+/// or unreadable (the tick has no such figures).
+fn cells<T: std::str::FromStr>(row: &[String], columns: &[usize]) -> Option<Vec<T>> {
+    columns.iter().map(|&i| row[i].parse::<T>().ok()).collect()
+}
+
 /// The match funnel in `trace.csv` narrows at every step: features, those
 /// with a candidate in the search radius, those passing the ratio test, the
 /// matches, the inliers, the correct inliers.
@@ -195,11 +201,7 @@ fn funnel_narrows(trace: &std::path::Path) {
     .map(&column);
     let mut checked = 0;
     for row in &rows {
-        let Some(counts) = steps
-            .iter()
-            .map(|&i| row[i].parse::<u32>().ok())
-            .collect::<Option<Vec<u32>>>()
-        else {
+        let Some(counts) = cells::<u32>(row, &steps) else {
             continue; // no accepted fix on this tick
         };
         if row[column("fix_status")] != "0" {
@@ -223,11 +225,7 @@ fn hops_in_order(trace: &std::path::Path) {
     let hops = ["matches_ms", "fix_ms", "estimate_ms", "command_ms"].map(&column);
     let mut checked = 0;
     for row in &rows {
-        let Some(times) = hops
-            .iter()
-            .map(|&i| row[i].parse::<f64>().ok())
-            .collect::<Option<Vec<f64>>>()
-        else {
+        let Some(times) = cells::<f64>(row, &hops) else {
             continue; // a tick without a frame
         };
         assert!(

@@ -65,8 +65,8 @@ struct MachineMeter {
     steal_start: Option<u64>,
 }
 
-/// The meter's SCHED_FIFO priority (stages may ask for 1-99; the default
-/// scenario asks for none).
+/// The meter's SCHED_FIFO priority: above every stage's (stages may ask for
+/// 1-99; the default scenario's highest is 60).
 const METER_PRIORITY: u8 = 95;
 /// The step the meter sleeps.
 const METER_STEP: std::time::Duration = std::time::Duration::from_millis(5);
@@ -84,9 +84,8 @@ impl MachineMeter {
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
         let flag = std::sync::Arc::clone(&stop);
         let thread = std::thread::spawn(move || {
-            // Above every stage (they run on the normal scheduler unless a
-            // scenario says otherwise), so that its lateness is the VM's and
-            // the kernel's, not the pipeline's use of the cores; where
+            // Above every stage, so that its lateness is the VM's and the
+            // kernel's, not the pipeline's use of the cores; where
             // SCHED_FIFO is refused it still runs, and says less.
             let _ = lodestar_stage::scheduling::apply(
                 "machine meter",

@@ -350,10 +350,9 @@ impl Trace {
     pub fn accuracy(&self, areas: &[[f64; 4]]) -> Value {
         let (mut sq, mut n, mut sq_obs, mut n_obs, mut max_err) =
             (0.0, 0usize, 0.0, 0usize, 0.0f64);
-        let (mut nees, mut n_nees) = (0.0, 0usize);
-        let mut estimate_axis_nees = [0.0; 3];
-        // The NEES tick by tick, whole and per axis: their correlation in
-        // time sets how far an honest flight's averages may stray from 1.
+        // The NEES tick by tick, per axis and whole (over 3): their means are
+        // the report's, their correlation in time sets how far an honest
+        // flight's means may stray from 1.
         let mut nees_series: [Vec<f64>; 4] = Default::default();
         let (mut track_sq, mut n_track) = (0.0, 0usize);
         let mut fixes = 0u64;
@@ -400,13 +399,9 @@ impl Trace {
             if let Some(inv) = cov.try_inverse() {
                 let m = (e.transpose() * inv * e)[(0, 0)];
                 if m.is_finite() {
-                    nees += m;
-                    n_nees += 1;
                     nees_series[3].push(m / 3.0);
-                    for (i, n) in estimate_axis_nees.iter_mut().enumerate() {
-                        let axis = e[i] * e[i] / cov[(i, i)];
-                        *n += axis;
-                        nees_series[i].push(axis);
+                    for (i, series) in nees_series[..3].iter_mut().enumerate() {
+                        series.push(e[i] * e[i] / cov[(i, i)]);
                     }
                 }
             }
@@ -421,13 +416,8 @@ impl Trace {
         let median = quantile(&mut fix_errors, 0.5);
         let bounded = ratios.len();
         let axis_nees = axis_nees.map(|n| finite(n / bounded as f64));
-        let estimate_axis_nees = estimate_axis_nees.map(|s| {
-            finite(if n_nees == 0 {
-                f64::NAN
-            } else {
-                s / n_nees as f64
-            })
-        });
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64; // NaN when empty
+        let estimate_axis_nees: Vec<_> = nees_series[..3].iter().map(|v| finite(mean(v))).collect();
         // 95% bounds of an honest flight's ANEES and per-axis NEES over this
         // flight's length and correlation (lodestar_stats::consistency).
         let bounds_of = |series: &[f64], dof: usize| {
@@ -442,7 +432,7 @@ impl Trace {
             "position_rmse_observed_m": finite(rms(sq_obs, n_obs)),
             "max_position_error_m": finite(if n == 0 { f64::NAN } else { max_err }),
             "tracking_rmse_m": finite(rms(track_sq, n_track)),
-            "anees": finite(if n_nees == 0 { f64::NAN } else { nees / n_nees as f64 / 3.0 }),
+            "anees": finite(mean(&nees_series[3])),
             "nees_per_axis": estimate_axis_nees,
             "anees_bounds95": anees_bounds,
             "nees_per_axis_bounds95": axis_bounds,

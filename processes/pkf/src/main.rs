@@ -192,6 +192,13 @@ impl PkfStage {
         Ok(())
     }
 
+    /// Publishes the prediction alone for `w`, whose fix did not come by
+    /// its deadline.
+    fn publish_prediction(&mut self, ctx: &mut Context, w: Waiting) -> Result<()> {
+        self.fix_timeouts += 1;
+        self.publish(ctx, w.tick, w.capture_ns, w.since_ns, false)
+    }
+
     /// When tick `t`'s prediction goes out if its fix has not come:
     /// [`FIX_WAIT`] of a tick after the tick's slot began (its `due_ns` less
     /// a tick), so that a tick the source started late still leaves control
@@ -214,9 +221,8 @@ impl PkfStage {
                 // fix: this process did not run between that tick's
                 // deadline and this tick. Its estimate goes out now, late
                 // but not lost, and before the timeline moves past it.
-                self.fix_timeouts += 1;
                 self.timeouts_overrun += 1;
-                self.publish(ctx, w.tick, w.capture_ns, w.since_ns, false)?;
+                self.publish_prediction(ctx, w)?;
             } else {
                 // Lockstep: the source moved on, so that tick's command came
                 // from another instance (a hand-over); nothing to publish.
@@ -368,8 +374,7 @@ impl Stage for PkfStage {
             if let Some(w) = self.waiting {
                 if now_ns() >= w.deadline_ns {
                     self.waiting = None;
-                    self.fix_timeouts += 1;
-                    self.publish(ctx, w.tick, w.capture_ns, w.since_ns, false)?;
+                    self.publish_prediction(ctx, w)?;
                 }
             }
         }
