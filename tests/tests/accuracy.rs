@@ -48,8 +48,11 @@ fn whole_route_is_honest_on_every_axis_at_two_seeds() {
         // `lodestar fix-noise` measured on the route flown in reverse (the
         // fixes' persistent error a state of the filter, no tuned factor).
         // Measured (2026-12-22, matches refined through the raster's
-        // bilinear): ANEES 0.84 and 0.91; per axis 1.08 / 0.66 / 0.57 and
-        // 0.99 / 0.95 / 0.80 (refined before that: 0.93 and 0.89; unrefined, with
+        // bilinear, each fix checked against the prediction with its whole
+        // error): ANEES 0.88 and 0.91; per axis 1.10 / 0.77 / 0.67 and
+        // 0.94 / 1.01 / 0.73 (with the refinement's covariance alone in
+        // that check: 0.84 and 0.91, 1.08 / 0.66 / 0.57 and 0.99 / 0.95 /
+        // 0.80; refined before the bilinear: 0.93 and 0.89; unrefined, with
         // the one noise factor the model replaced: 1.04 / 1.55 / 0.57 and
         // 1.01 / 1.67 / 0.57; refined with the PKF's old landmark term,
         // z 0.41 and 0.47).
@@ -58,8 +61,8 @@ fn whole_route_is_honest_on_every_axis_at_two_seeds() {
         // And within the bounds an honest filter keeps over this flight's
         // length and correlation (lodestar_stats::consistency), which hold
         // 1 and are informative: measured (2026-12-22) 0.74-1.30 and
-        // 0.75-1.28 around ANEES 0.84 and 0.91, the NEES correlated over
-        // 58-66 ticks (it runs on through the gaps between the areas).
+        // 0.76-1.27 around ANEES 0.88 and 0.91, the NEES correlated over
+        // 55-65 ticks (it runs on through the gaps between the areas).
         let bounds = a["anees_bounds95"].as_array().expect("anees_bounds95");
         let (lo, hi) = (num(&bounds[0]), num(&bounds[1]));
         assert!(
@@ -80,10 +83,10 @@ fn whole_route_is_honest_on_every_axis_at_two_seeds() {
         }
         // Accuracy: the targets, fix error median and observed
         // RMSE at most 3 m, fix error / CRB at most 1.5 at the median.
-        // Measured (2026-12-22, matches refined): 2092 frames, 2031 and
-        // 2018 fixes; fix error median 2.50 and 2.53 m; observed RMSE 1.96
-        // and 2.02 m; fix error / CRB median 1.02 and 1.03, 95th
-        // percentile 2.35 and 2.38. Unrefined (2026-12-19): 1981 and 1957
+        // Measured (2026-12-22, matches refined, the whole-error check):
+        // 2092 frames, 2044 and 2038 fixes; fix error median 2.56 and
+        // 2.57 m; observed RMSE 2.06 and 2.03 m; fix error / CRB median
+        // 1.03 and 1.05, 95th percentile 2.48 and 2.35. Unrefined (2026-12-19): 1981 and 1957
         // fixes, 6.6 and 6.6 m, 4.93 and 4.83 m, 1.21 and 1.18, 2.70 and
         // 2.60, which fail these.
         assert!(num(&a["fixes"]) >= 1900.0, "seed {seed}: {a}");

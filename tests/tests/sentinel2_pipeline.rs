@@ -17,7 +17,9 @@
 //! whole (11-12 m), so a model measured over a route leaves the covariance
 //! conservative here (ANEES 0.94 over the whole route). With the matches
 //! refined against the template and the model re-measured on the default
-//! world (2026-12-22): 698 fixes, RMSE 6.07 m, ANEES 1.51.
+//! world (2026-12-22): 698 fixes, RMSE 6.07 m, ANEES 1.51; with the
+//! refinement sampling the template through its bilinear (re-measured the
+//! same day): 697 fixes, RMSE 6.32 m, ANEES 1.61.
 
 use std::process::Command;
 

@@ -99,7 +99,15 @@ impl Stage for Ransac {
 
         let config = ctx.config;
         let prior = self.prior.estimate().map(|e| pose_prior(config, e, tick));
-        let mut options = PoseOptions::default();
+        let mut options = PoseOptions {
+            // The fix is checked against the prediction with its whole error
+            // (the noise model's white and persistent parts), not the
+            // refinement's sigma alone: fixes are 1.5x that on the default
+            // world (docs/accuracy.md, "The fix checked against the
+            // prediction with its whole error").
+            fix_error_scale: config.fix_noise.total_scale(),
+            ..PoseOptions::default()
+        };
         // Uniform sampling: PROSAC on the ratio-test order lost 41-116 of 272
         // fixes on the default flight (its early samples all come from the
         // top few matches, whose ranking says little here). SPRT only pays

@@ -39,6 +39,10 @@ pub struct PoseOptions {
     pub gate_confidence: f64,
     /// Confidence of the whole-fix check against the prediction.
     pub fix_confidence: f64,
+    /// The fix centre's error over the refinement's own sigma, per world
+    /// axis, for that check: what a noise model measured against truth says
+    /// a fix's error is (1: the refinement's covariance as it is).
+    pub fix_error_scale: Vector3<f64>,
     /// Final Levenberg-Marquardt refinement.
     pub refine: RefineOptions,
     /// How models are verified (vector lanes or the scalar reference).
@@ -56,6 +60,7 @@ impl Default for PoseOptions {
             gate_confidence: 0.95,
             // A rejected fix is a lost measurement: only reject what is very unlikely.
             fix_confidence: 0.999,
+            fix_error_scale: Vector3::repeat(1.0),
             refine: RefineOptions::default(),
             scoring: Scoring::F32Lanes,
         }
@@ -390,6 +395,13 @@ fn check_options(options: &PoseOptions) -> Result<(), PoseError> {
             return invalid(name, "must be strictly between 0 and 1");
         }
     }
+    if !options
+        .fix_error_scale
+        .iter()
+        .all(|c| c.is_finite() && *c > 0.0)
+    {
+        return invalid("fix error scale", "must be positive on every axis");
+    }
     if options.ransac.max_iterations == 0 {
         return invalid("max iterations", "must be at least 1");
     }
@@ -647,9 +659,12 @@ fn finish(
 
     let prior_mahalanobis_sq = match prior {
         Some(prior) => {
-            let fix_cov = refinement
-                .centre_covariance()
-                .unwrap_or_else(nalgebra::Matrix3::zeros);
+            let scale = nalgebra::Matrix3::from_diagonal(&options.fix_error_scale);
+            let fix_cov = scale
+                * refinement
+                    .centre_covariance()
+                    .unwrap_or_else(nalgebra::Matrix3::zeros)
+                * scale;
             Some(check_fix_against_prior(
                 prior,
                 &pose.centre,

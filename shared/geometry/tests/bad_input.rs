@@ -253,3 +253,63 @@ fn a_fix_that_contradicts_the_prediction_is_rejected() {
         other => panic!("{other:?}"),
     }
 }
+
+/// The whole-fix check takes the fix's error as `S P_b* S` with the noise
+/// model's scale `S` (`PoseOptions::fix_error_scale`): the same fix is
+/// nearer a prediction it is checked against with its whole error, by
+/// exactly that covariance; a scale that is not positive is refused.
+#[test]
+fn the_fix_check_takes_the_fix_error_scale() {
+    let s = scene();
+    let mut prior = honest_prior(&s.truth);
+    // Close enough for every correspondence to pass the gate.
+    prior.pose.centre += Vector3::new(6.0, -4.0, 2.0);
+    prior.centre_covariance = Matrix3::identity() * 4.0;
+    let at = |scale: Vector3<f64>| {
+        let options = PoseOptions {
+            fix_error_scale: scale,
+            ..PoseOptions::default()
+        };
+        estimate_pose(&s.camera, &s.pixels, &s.points, &options, Some(&prior)).unwrap()
+    };
+    let plain = at(Vector3::repeat(1.0));
+    let scale = Vector3::new(1.5, 2.0, 3.0);
+    let scaled = at(scale);
+    // The scale changes the check, not the fix.
+    assert_eq!(plain.pose.centre, scaled.pose.centre);
+    let fix_cov = scaled
+        .covariance
+        .unwrap()
+        .fixed_view::<3, 3>(3, 3)
+        .into_owned();
+    let s_m = Matrix3::from_diagonal(&scale);
+    let diff = scaled.pose.centre - prior.pose.centre;
+    let expected = (diff.transpose()
+        * (prior.centre_covariance + s_m * fix_cov * s_m)
+            .try_inverse()
+            .unwrap()
+        * diff)[(0, 0)];
+    let d2 = scaled.prior_mahalanobis_sq.unwrap();
+    assert!(
+        (d2 - expected).abs() < 1e-9 * expected,
+        "{d2} vs {expected}"
+    );
+    assert!(d2 < plain.prior_mahalanobis_sq.unwrap());
+    for bad in [0.0, -1.0, f64::NAN] {
+        let options = PoseOptions {
+            fix_error_scale: Vector3::new(1.0, bad, 1.0),
+            ..PoseOptions::default()
+        };
+        let e = estimate_pose(&s.camera, &s.pixels, &s.points, &options, Some(&prior)).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                PoseError::InvalidOption {
+                    name: "fix error scale",
+                    ..
+                }
+            ),
+            "{e:?}"
+        );
+    }
+}

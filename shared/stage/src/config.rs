@@ -412,6 +412,15 @@ impl FixNoise {
         }
     }
 
+    /// A fix's whole error over its own sigma per axis, `sqrt(c_w² + c_m²)`:
+    /// the white and the persistent part together, as the prediction sees
+    /// a fix it has no shift estimate for.
+    pub fn total_scale(&self) -> nalgebra::Vector3<f64> {
+        nalgebra::Vector3::from_fn(|i, _| {
+            (self.white_scale.powi(2) + self.persistent_scale[i].powi(2)).sqrt()
+        })
+    }
+
     /// Each number finite and within what a fix's error can be.
     pub fn validate(&self) -> Result<()> {
         if !(self.white_scale.is_finite() && (0.1..=1000.0).contains(&self.white_scale)) {
