@@ -11,7 +11,6 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, ensure, Context, Result};
 use clap::Args;
 use lodestar_filter::{fit_fix_errors, FixErrorFit, FixSample};
-use lodestar_stage::Mode;
 use nalgebra::Vector3;
 
 use crate::pipeline::run_cmd::{self, RunArgs};
@@ -124,24 +123,14 @@ pub fn run(args: &FixNoiseArgs) -> Result<()> {
 /// One calibration flight: `lodestar run --mode lockstep --reverse-route` into `out`.
 fn fly(args: &FixNoiseArgs, seed: u64, out: &Path) -> Result<()> {
     run_cmd::run(&RunArgs {
-        scenario: args.scenario.clone(),
-        mode: Mode::Lockstep,
         duration: args.duration,
-        cores: Vec::new(), // all available
-        seed,
-        out: out.to_path_buf(),
-        run: "fix-noise".into(),
-        swap_at: Vec::new(),
-        kill_at: Vec::new(),
-        paced: false,
-        stall_timeout: 10.0,
-        spares: false,
         reverse_route: !args.same_route,
-        build_missing: true,
-        check: false,
-        mavlink: None,
-        foxglove: None,
-        record: None,
+        ..RunArgs::lockstep(
+            args.scenario.clone(),
+            seed,
+            out.to_path_buf(),
+            "fix-noise".into(),
+        )
     })
 }
 

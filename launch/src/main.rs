@@ -68,7 +68,7 @@ enum Command {
     /// Replace one stage of a running pipeline with a new process (make before break).
     Swap(pipeline::swap_cmd::SwapArgs),
     /// The pipeline's benchmarks: transport, per-stage latency, the deadline
-    /// study, render time.
+    /// study, render time, the MAVLink bridge, accuracy over many seeds.
     Bench(bench_cmd::BenchArgs),
     /// The fuzz campaign over every parser and message: no panic, no hang.
     Fuzz(fuzz_cmd::FuzzArgs),

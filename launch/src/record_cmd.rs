@@ -14,7 +14,6 @@ use clap::Args;
 use lodestar_calibration::CameraCalibration;
 use lodestar_dataset::{DatasetWriter, Initial, Manifest};
 use lodestar_geometry::PinholeCamera;
-use lodestar_stage::Mode;
 
 use crate::pipeline::launcher::launch;
 use crate::pipeline::run_cmd::{prepare, RunArgs};
@@ -56,28 +55,19 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         }
     }
     let run_args = RunArgs {
-        scenario: args.scenario.clone(),
-        mode: Mode::Lockstep,
         duration: args.duration,
         cores: if args.cores.is_empty() {
             crate::pipeline::process::available_cores()
         } else {
             args.cores.clone()
         },
-        seed: args.seed,
-        out: out.join("run"),
-        run: args.run.clone(),
-        swap_at: Vec::new(),
-        kill_at: Vec::new(),
-        paced: false,
-        stall_timeout: 10.0,
         spares: true,
-        reverse_route: false,
-        build_missing: true,
-        check: false,
-        mavlink: None,
-        foxglove: None,
-        record: None,
+        ..RunArgs::lockstep(
+            args.scenario.clone(),
+            args.seed,
+            out.join("run"),
+            args.run.clone(),
+        )
     };
     let mut config = prepare(&run_args)?;
     if config.replay.is_some() {

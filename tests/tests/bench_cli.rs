@@ -141,3 +141,68 @@ fn deadline_study_writes_its_contract() {
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("no case '3cores-10hz'"), "{err}");
 }
+
+/// `lodestar bench seeds` over two short flights: each flight's figures are
+/// its own run's, and the pooled ANEES is their sample-weighted mean with
+/// bounds narrower than either flight's (two flights hold more independent
+/// samples than one).
+#[test]
+fn seed_study_pools_its_flights() {
+    let base = lodestar_tests::flight::scratch("seeds-bench");
+    let scenario = lodestar_tests::flight::default_scenario(&base);
+    let (dir, v) = bench(
+        "seeds",
+        &[
+            "--flights",
+            "2",
+            "--seed",
+            "5",
+            "--duration",
+            "8",
+            "--scenario",
+            scenario.to_str().unwrap(),
+        ],
+    );
+    let flights = v["flights"].as_array().unwrap();
+    let seeds: Vec<u64> = flights
+        .iter()
+        .map(|f| f["seed"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seeds, [5, 6], "{v}");
+    let (mut weighted, mut samples) = (0.0, 0.0);
+    for f in flights {
+        let seed = f["seed"].as_u64().unwrap();
+        let report: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join(format!("seed-{seed}/report.json"))).unwrap(),
+        )
+        .unwrap();
+        let a = &report["accuracy"];
+        assert_eq!(report["seed"].as_u64(), Some(seed));
+        assert_eq!(f["anees"], a["anees"], "seed {seed}");
+        assert_eq!(f["anees_bounds95"], a["anees_bounds95"], "seed {seed}");
+        // Eight seconds over the default world: fixes at nearly every frame,
+        // within metres of the truth.
+        assert!(f["fixes"].as_u64().unwrap() >= 70, "{f}");
+        let rmse = f["position_rmse_observed_m"].as_f64().unwrap();
+        assert!(rmse > 0.0 && rmse < 10.0, "{f}");
+        let n = f["nees_samples"].as_f64().unwrap();
+        weighted += f["anees"].as_f64().unwrap() * n;
+        samples += n;
+    }
+    let pooled = v["pooled_anees"].as_f64().unwrap();
+    assert!((pooled - weighted / samples).abs() < 1e-9, "{v}");
+    let (lo, hi) = (
+        v["pooled_anees_bounds95"][0].as_f64().unwrap(),
+        v["pooled_anees_bounds95"][1].as_f64().unwrap(),
+    );
+    for f in flights {
+        let (flo, fhi) = (
+            f["anees_bounds95"][0].as_f64().unwrap(),
+            f["anees_bounds95"][1].as_f64().unwrap(),
+        );
+        assert!(lo > flo && hi < fhi, "pooled {lo}-{hi}, flight {flo}-{fhi}");
+    }
+    for count in ["anees_on_target", "axes_on_target", "within_own_bounds"] {
+        assert!(v[count].as_u64().unwrap() <= 2, "{count}: {v}");
+    }
+}

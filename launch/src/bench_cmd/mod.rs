@@ -4,6 +4,7 @@
 pub mod deadline;
 pub mod mavlink;
 pub mod render;
+pub mod seeds;
 pub mod stages;
 pub mod transport;
 
@@ -31,6 +32,9 @@ enum BenchCommand {
     Render(render::RenderArgs),
     /// The MAVLink bridge: the flight with and without it, and its estimate-to-wire latency.
     Mavlink(mavlink::MavlinkBenchArgs),
+    /// One route flown at many seeds in lockstep: accuracy and ANEES, each
+    /// flight's against its honest bounds, and pooled.
+    Seeds(seeds::SeedsArgs),
     /// The CPU hog of the deadline study (started by it).
     #[command(hide = true)]
     Hog,
@@ -45,6 +49,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         BenchCommand::Deadline(a) => deadline::run(a),
         BenchCommand::Render(a) => render::run(a),
         BenchCommand::Mavlink(a) => mavlink::run(a),
+        BenchCommand::Seeds(a) => seeds::run(a),
         BenchCommand::Hog => deadline::hog(),
     }
 }

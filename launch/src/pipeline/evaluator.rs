@@ -437,6 +437,7 @@ impl Trace {
             "anees_bounds95": anees_bounds,
             "nees_per_axis_bounds95": axis_bounds,
             "nees_correlation_ticks": nees_tau,
+            "nees_samples": nees_series[3].len(),
             "fixes": fixes,
             "estimated_ticks": n,
             "observed_ticks": n_obs,

@@ -84,6 +84,34 @@ pub struct RunArgs {
 }
 
 impl RunArgs {
+    /// A lockstep flight of `scenario` (the default scenario with `None`)
+    /// at `seed` into `out`, on every available core, building a missing
+    /// world and map, with no swaps, kills or bridges: what the commands
+    /// that fly the pipeline as a measurement (`fix-noise`, `record`,
+    /// `bench seeds`) start from.
+    pub fn lockstep(scenario: Option<PathBuf>, seed: u64, out: PathBuf, run: String) -> Self {
+        Self {
+            scenario,
+            mode: Mode::Lockstep,
+            duration: None,
+            cores: Vec::new(),
+            seed,
+            out,
+            run,
+            swap_at: Vec::new(),
+            kill_at: Vec::new(),
+            paced: false,
+            stall_timeout: 10.0,
+            spares: false,
+            reverse_route: false,
+            build_missing: true,
+            check: false,
+            mavlink: None,
+            foxglove: None,
+            record: None,
+        }
+    }
+
     /// What the flags ask of the launcher for the run `config` describes
     /// (its bridges: `--mavlink`, `--foxglove`, `--record` or the scenario's
     /// `[mavlink]` and `[foxglove]` tables).
