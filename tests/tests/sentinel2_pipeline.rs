@@ -1,5 +1,6 @@
 //! The built-in real scenario, `scenarios/sentinel2.toml`, flown closed loop
-//! by the five stage processes in lockstep over the first 70 s of its route:
+//! by the five stage processes in lockstep over the first 70 s of its route,
+//! then over the whole route (issue 13's 10 m target):
 //! the Sentinel-2 pair shipped in `data/`, the world imported and
 //! co-registered and its ORB map built by `lodestar run` itself from the
 //! scenario's `world_import` and `map_build` keys (kept in `target/` for the
@@ -128,5 +129,42 @@ fn the_sentinel2_scenario_flies_closed_loop_on_real_imagery() {
     // and an honest covariance, ANEES within [0.5, 2].
     assert!(rmse <= 15.0, "observed position RMSE {rmse} m");
     assert!((0.5..=2.0).contains(&anees), "ANEES {anees}");
+
+    // The whole route (682 s, over the clouds and back), on the world the
+    // flight above built: issue 13's targets for a world the noise model was
+    // not measured on, observed RMSE at most 10 m and ANEES within [0.5, 2].
+    // Measured (2026-12-22, seed 1): 6764 fixes of 6821 frames, 7.21 m,
+    // ANEES 1.23. With the whole-fix check on the refinement's covariance
+    // alone, a run of biased fixes at 415-440 s took the estimate 40-60 m
+    // off and the check then turned the correct fixes away for 20 s:
+    // 10.80 m, ANEES 1.50, which fails here.
+    let whole = scratch.join("whole");
+    let run = Command::new(binary("lodestar"))
+        .args(["run", "--mode", "lockstep", "--seed", "1", "--scenario"])
+        .arg(&scenario)
+        .arg("--out")
+        .arg(&whole)
+        .arg("--run")
+        .arg(format!("t{}-s2-whole", std::process::id()))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        run.status.success(),
+        "lodestar run (whole route) failed:\n{stderr}"
+    );
+    let report: Value =
+        serde_json::from_str(&std::fs::read_to_string(whole.join("report.json")).unwrap()).unwrap();
+    let accuracy = &report["accuracy"];
+    println!("whole route: {accuracy}");
+    assert_eq!(report["lost_frames"], 0, "{report}");
+    let frames = report["frames"].as_f64().unwrap();
+    let fixes = accuracy["fixes"].as_f64().unwrap();
+    // Clouds cover part of the route; 95% of the frames still fix.
+    assert!(fixes >= 0.95 * frames, "{fixes} fixes of {frames} frames");
+    let rmse = accuracy["position_rmse_observed_m"].as_f64().unwrap();
+    assert!(rmse <= 10.0, "whole route: observed position RMSE {rmse} m");
+    let anees = accuracy["anees"].as_f64().unwrap();
+    assert!((0.5..=2.0).contains(&anees), "whole route: ANEES {anees}");
     let _ = std::fs::remove_dir_all(&scratch);
 }
