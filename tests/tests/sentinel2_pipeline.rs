@@ -22,6 +22,7 @@
 //! refinement sampling the template through its bilinear (re-measured the
 //! same day): 697 fixes, RMSE 6.32 m, ANEES 1.61.
 
+use std::path::Path;
 use std::process::Command;
 
 use lodestar_tests::binary;
@@ -57,6 +58,28 @@ fn cloud_share(
     cloud as f64 / all.max(1) as f64
 }
 
+/// `lodestar run` in lockstep at seed 1 over `scenario` into `out`, with
+/// `extra` flags; its report.
+fn fly(scenario: &Path, out: &Path, name: &str, extra: &[&str]) -> Value {
+    let run = Command::new(binary("lodestar"))
+        .args(["run", "--mode", "lockstep", "--seed", "1"])
+        .args(extra)
+        .arg("--scenario")
+        .arg(scenario)
+        .arg("--out")
+        .arg(out)
+        .arg("--run")
+        .arg(format!("t{}-{name}", std::process::id()))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        run.status.success(),
+        "lodestar run ({name}) failed:\n{stderr}"
+    );
+    serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
+}
+
 #[test]
 fn the_sentinel2_scenario_flies_closed_loop_on_real_imagery() {
     let scratch = std::env::temp_dir().join(format!("lodestar-s2-{}", std::process::id()));
@@ -64,22 +87,8 @@ fn the_sentinel2_scenario_flies_closed_loop_on_real_imagery() {
     std::fs::create_dir_all(&scratch).unwrap();
     let (scenario, built) = sentinel2_scenario(&scratch);
     let out = scratch.join("run");
-    let run = Command::new(binary("lodestar"))
-        .args(["run", "--mode", "lockstep", "--duration", "70", "--seed"])
-        .arg("1")
-        .arg("--scenario")
-        .arg(&scenario)
-        .arg("--out")
-        .arg(&out)
-        .arg("--run")
-        .arg(format!("t{}-s2", std::process::id()))
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(run.status.success(), "lodestar run failed:\n{stderr}");
+    let report = fly(&scenario, &out, "s2", &["--duration", "70"]);
     assert!(built.join("world/world.json").exists() && built.join("map.ldmap").exists());
-    let report: Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     let accuracy = &report["accuracy"];
     println!("{accuracy}");
 
@@ -139,22 +148,7 @@ fn the_sentinel2_scenario_flies_closed_loop_on_real_imagery() {
     // off and the check then turned the correct fixes away for 20 s:
     // 10.80 m, ANEES 1.50, which fails here.
     let whole = scratch.join("whole");
-    let run = Command::new(binary("lodestar"))
-        .args(["run", "--mode", "lockstep", "--seed", "1", "--scenario"])
-        .arg(&scenario)
-        .arg("--out")
-        .arg(&whole)
-        .arg("--run")
-        .arg(format!("t{}-s2-whole", std::process::id()))
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(
-        run.status.success(),
-        "lodestar run (whole route) failed:\n{stderr}"
-    );
-    let report: Value =
-        serde_json::from_str(&std::fs::read_to_string(whole.join("report.json")).unwrap()).unwrap();
+    let report = fly(&scenario, &whole, "s2-whole", &[]);
     let accuracy = &report["accuracy"];
     println!("whole route: {accuracy}");
     assert_eq!(report["lost_frames"], 0, "{report}");
