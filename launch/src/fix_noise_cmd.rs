@@ -1,10 +1,14 @@
 //! `lodestar fix-noise`: measures the camera fixes' error model against
 //! truth (README, "The noise model"). Flies a scenario's route in reverse,
-//! in lockstep, a few times (or reads a finished run's `trace.csv`), fits
-//! each axis's white and persistent part
-//! (`lodestar_filter::fit_fix_errors`) and prints the `[fix_noise]` table a
-//! scenario takes, also written to `OUT/fix_noise.toml` and, with the
-//! measured statistics, `OUT/fix_noise.json`.
+//! in lockstep, a few times (or reads finished runs' `trace.csv`), fits
+//! each axis's white and persistent part of the error of the position each
+//! frame's bearings give on their own (the trace's `frame_*` columns: what
+//! the filter takes; `lodestar_filter::fit_fix_errors`), and of the fix
+//! centres' error against their own covariance (`fix_*`: what the ransac
+//! stage checks against the prediction) the `check_scale`, and prints the
+//! `[fix_noise]` table a scenario takes, also written to
+//! `OUT/fix_noise.toml` and, with the measured statistics,
+//! `OUT/fix_noise.json`.
 
 use std::path::{Path, PathBuf};
 
@@ -63,7 +67,7 @@ pub fn run(args: &FixNoiseArgs) -> Result<()> {
     };
     // The flights' fixes in one series, each flight's ticks past the last
     // one's by more than the longest lag: no pair spans two flights.
-    let (mut samples, mut dt, mut offset) = (Vec::new(), None, 0);
+    let (mut bearings, mut centres, mut dt, mut offset) = (Vec::new(), Vec::new(), None, 0);
     for trace in &traces {
         let tick = tick_of(&trace.with_file_name("report.json"))?;
         if dt.is_some_and(|dt| dt != tick) {
@@ -73,33 +77,42 @@ pub fn run(args: &FixNoiseArgs) -> Result<()> {
             );
         }
         dt = Some(tick);
-        let fixes = read_fixes(trace)?;
-        let last = fixes.iter().map(|s| s.tick).max().unwrap_or(0);
-        samples.extend(fixes.into_iter().map(|s| FixSample {
+        let (by_bearings, by_centre) = (
+            read_fixes(trace, FixPosition::Bearings)?,
+            read_fixes(trace, FixPosition::Centre)?,
+        );
+        let last = by_centre.iter().map(|s| s.tick).max().unwrap_or(0);
+        let shifted = |s: FixSample| FixSample {
             tick: s.tick + offset,
             ..s
-        }));
+        };
+        bearings.extend(by_bearings.into_iter().map(shifted));
+        centres.extend(by_centre.into_iter().map(shifted));
         offset += last + 1 + lodestar_filter::shift::MAX_LAG as u64;
     }
     let dt = dt.expect("at least one flight");
-    let fit = fit_fix_errors(&samples, dt).with_context(|| {
-        format!(
-            "{} fixes with a covariance in {}: too few to fit (at least 20)",
-            samples.len(),
-            traces
-                .iter()
-                .map(|t| t.display().to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
-        )
-    })?;
-    let table = fix_noise_toml(&fit);
+    let fit_of = |samples: &[FixSample], what: &str| {
+        fit_fix_errors(samples, dt).with_context(|| {
+            format!(
+                "{} fixes with {what} in {}: too few to fit (at least 20)",
+                samples.len(),
+                traces
+                    .iter()
+                    .map(|t| t.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        })
+    };
+    let fit = fit_of(&bearings, "a position from their bearings")?;
+    let check = fit_of(&centres, "a centre covariance")?.c2.map(f64::sqrt);
+    let table = fix_noise_toml(&fit, &check);
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     std::fs::write(args.out.join("fix_noise.toml"), &table)?;
     std::fs::write(
         args.out.join("fix_noise.json"),
-        serde_json::to_string_pretty(&fit_json(&fit, &traces))?,
+        serde_json::to_string_pretty(&fit_json(&fit, &check, &traces))?,
     )?;
     eprintln!(
         "{} fixes in {} flights; per axis x / y / z: c2 {:.2} / {:.2} / {:.2}, \
@@ -151,9 +164,29 @@ fn tick_of(report: &Path) -> Result<f64> {
     Ok(dt)
 }
 
-/// Every fix of the trace with a covariance: its error against the truth
-/// and its own sigma.
-fn read_fixes(trace: &Path) -> Result<Vec<FixSample>> {
+/// Which position of each fix the trace's columns give.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum FixPosition {
+    /// The position the fix's bearings give on their own (`frame_*`):
+    /// what the filter takes, which the model is measured on.
+    Bearings,
+    /// The fix's centre from all its inliers (`fix_*`): what the ransac
+    /// stage checks against the prediction.
+    Centre,
+}
+
+impl FixPosition {
+    fn column(self) -> &'static str {
+        match self {
+            FixPosition::Bearings => "frame",
+            FixPosition::Centre => "fix",
+        }
+    }
+}
+
+/// Every fix of the trace with a covariance: the error against the truth
+/// of its `position`, and that position's own sigma.
+fn read_fixes(trace: &Path, position: FixPosition) -> Result<Vec<FixSample>> {
     let text = std::fs::read_to_string(trace)
         .with_context(|| format!("cannot read trace {}", trace.display()))?;
     let mut lines = text.lines();
@@ -171,8 +204,15 @@ fn read_fixes(trace: &Path) -> Result<Vec<FixSample>> {
     let tick = column("tick")?;
     let status = column("fix_status")?;
     let truth = [column("x")?, column("y")?, column("z")?];
-    let fix = [column("fix_x")?, column("fix_y")?, column("fix_z")?];
-    let sigma = [column("fix_sx")?, column("fix_sy")?, column("fix_sz")?];
+    let axes = |prefix: &str| -> Result<[usize; 3]> {
+        Ok([
+            column(&format!("{prefix}x"))?,
+            column(&format!("{prefix}y"))?,
+            column(&format!("{prefix}z"))?,
+        ])
+    };
+    let fix = axes(&format!("{}_", position.column()))?;
+    let sigma = axes(&format!("{}_s", position.column()))?;
     let mut samples = Vec::new();
     for (n, line) in lines.enumerate() {
         let cells: Vec<&str> = line.split(',').collect();
@@ -185,7 +225,7 @@ fn read_fixes(trace: &Path) -> Result<Vec<FixSample>> {
                 header.len()
             );
         }
-        if cells[status] != "0" {
+        if cells[status] != "0" || cells[fix[0]].is_empty() {
             continue; // no fix this tick
         }
         let number = |i: usize| -> Result<f64> {
@@ -221,22 +261,31 @@ fn read_fixes(trace: &Path) -> Result<Vec<FixSample>> {
 }
 
 /// The `[fix_noise]` table of a scenario file.
-fn fix_noise_toml(fit: &FixErrorFit) -> String {
+fn fix_noise_toml(fit: &FixErrorFit, check: &Vector3<f64>) -> String {
     let p = &fit.persistent;
+    let u = &fit.common_scale;
     format!(
-        "[fix_noise]\nwhite_scale = {:.3}\npersistent_scale = [{:.3}, {:.3}, {:.3}]\n\
-         time_constant_s = [{:.2}, {:.2}, {:.2}]\n",
+        "[fix_noise]\nwhite_scale = {:.3}\ncommon_scale = [{:.3}, {:.3}, {:.3}]\n\
+         persistent_scale = [{:.3}, {:.3}, {:.3}]\n\
+         time_constant_s = [{:.2}, {:.2}, {:.2}]\n\
+         check_scale = [{:.3}, {:.3}, {:.3}]\n",
         fit.white_scale,
+        u.x,
+        u.y,
+        u.z,
         p.scale.x,
         p.scale.y,
         p.scale.z,
         p.time_constant_s.x,
         p.time_constant_s.y,
-        p.time_constant_s.z
+        p.time_constant_s.z,
+        check.x,
+        check.y,
+        check.z
     )
 }
 
-fn fit_json(fit: &FixErrorFit, traces: &[PathBuf]) -> serde_json::Value {
+fn fit_json(fit: &FixErrorFit, check: &Vector3<f64>, traces: &[PathBuf]) -> serde_json::Value {
     let v = |v: &Vector3<f64>| [v.x, v.y, v.z];
     serde_json::json!({
         "traces": traces.iter().map(|t| t.display().to_string()).collect::<Vec<_>>(),
@@ -244,10 +293,13 @@ fn fit_json(fit: &FixErrorFit, traces: &[PathBuf]) -> serde_json::Value {
         "c2": v(&fit.c2),
         "rho1": v(&fit.rho1),
         "tau_ticks": v(&fit.tau_ticks),
+        "white": v(&fit.white),
         "fix_noise": {
             "white_scale": fit.white_scale,
+            "common_scale": v(&fit.common_scale),
             "persistent_scale": v(&fit.persistent.scale),
             "time_constant_s": v(&fit.persistent.time_constant_s),
+            "check_scale": v(check),
         },
     })
 }

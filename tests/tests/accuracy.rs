@@ -47,21 +47,22 @@ fn whole_route_is_honest_on_every_axis_at_two_seeds() {
         // The targets for the covariance, from the noise model
         // `lodestar fix-noise` measured on the route flown in reverse (the
         // fixes' persistent error a state of the filter, no tuned factor).
-        // Measured (2026-12-22, matches refined through the raster's
-        // bilinear, each fix checked against the prediction with its whole
-        // error): ANEES 0.88 and 0.91; per axis 1.10 / 0.77 / 0.67 and
-        // 0.94 / 1.01 / 0.73 (with the refinement's covariance alone in
-        // that check: 0.84 and 0.91, 1.08 / 0.66 / 0.57 and 0.99 / 0.95 /
-        // 0.80; refined before the bilinear: 0.93 and 0.89; unrefined, with
-        // the one noise factor the model replaced: 1.04 / 1.55 / 0.57 and
-        // 1.01 / 1.67 / 0.57; refined with the PKF's old landmark term,
-        // z 0.41 and 0.47).
+        // Measured (2026-12-22, the noise model measured on the position
+        // the bearings give on their own, the filter's per-axis common
+        // white part, the bearings' pixel noise from the residuals' degrees
+        // of freedom): ANEES 1.03 and 1.07; per axis 1.14 / 0.79 / 1.03 and
+        // 1.00 / 1.06 / 1.11. With the model on the fix centres' covariance
+        // before it: 0.88 and 0.91, 1.10 / 0.77 / 0.67 and 0.94 / 1.01 /
+        // 0.73 (z conservative: the filter takes 8 of a fix's bearings, and
+        // their height is not the centre's); unrefined, with the one noise
+        // factor the model replaced: 1.04 / 1.55 / 0.57 and 1.01 / 1.67 /
+        // 0.57.
         let anees = num(&a["anees"]);
         assert!((0.7..=1.4).contains(&anees), "seed {seed}: ANEES {anees}");
         // And within the bounds an honest filter keeps over this flight's
         // length and correlation (lodestar_stats::consistency), which hold
-        // 1 and are informative: measured (2026-12-22) 0.74-1.30 and
-        // 0.76-1.27 around ANEES 0.88 and 0.91, the NEES correlated over
+        // 1 and are informative: measured (2026-12-22) 0.75-1.28 and
+        // 0.77-1.26 around ANEES 1.03 and 1.07, the NEES correlated over
         // 55-65 ticks (it runs on through the gaps between the areas).
         let bounds = a["anees_bounds95"].as_array().expect("anees_bounds95");
         let (lo, hi) = (num(&bounds[0]), num(&bounds[1]));
@@ -83,10 +84,10 @@ fn whole_route_is_honest_on_every_axis_at_two_seeds() {
         }
         // Accuracy: the targets, fix error median and observed
         // RMSE at most 3 m, fix error / CRB at most 1.5 at the median.
-        // Measured (2026-12-22, matches refined, the whole-error check):
-        // 2092 frames, 2044 and 2038 fixes; fix error median 2.56 and
-        // 2.57 m; observed RMSE 2.06 and 2.03 m; fix error / CRB median
-        // 1.03 and 1.05, 95th percentile 2.48 and 2.35. Unrefined (2026-12-19): 1981 and 1957
+        // Measured (2026-12-22, the model above): 2092 frames, 2048 and
+        // 2047 fixes; fix error median 2.58 and 2.53 m; observed RMSE 2.04
+        // and 2.19 m; fix error / CRB median 1.04 and 1.05, 95th
+        // percentile 2.45 and 2.49. Unrefined (2026-12-19): 1981 and 1957
         // fixes, 6.6 and 6.6 m, 4.93 and 4.83 m, 1.21 and 1.18, 2.70 and
         // 2.60, which fail these.
         assert!(num(&a["fixes"]) >= 1900.0, "seed {seed}: {a}");
@@ -102,14 +103,16 @@ fn whole_route_is_honest_on_every_axis_at_two_seeds() {
     }
     // The noise model measured on these forward flights describes the same
     // fixes as the shipped one, measured on the route flown in reverse.
-    // Measured (2026-12-19, unrefined, against that model), seed 1 / seed
-    // 2: at most 5%, 14% and 29% apart on c_w, c_m and T, what one 200 s
-    // flight's sampling gives (its ~70 independent stretches of the
-    // persistent part); the bounds leave 1.7x on each. Measured
-    // (2026-12-22, refined), seed 1 / seed 2: c_w 1.18 / 1.21, c_m
-    // 0.94 / 0.88 / 0.80 and 0.86 / 0.90 / 0.89, T 2.7 / 3.1 / 2.8 and
-    // 2.5 / 2.7 / 2.7 s, against 1.198, 0.90 / 0.94 / 0.92 and
-    // 2.6 / 3.3 / 3.0 s shipped: at most 2%, 13% and 18% apart.
+    // Measured (2026-12-22, the model on the bearings' own position), seed
+    // 1 / seed 2: c_w 0.88 / 0.92, c_u 0.86 / 0.78 and 0.88 / 0.70, c_m
+    // 0.94 / 0.92 / 0.41 and 0.93 / 0.91 / 0.34, T 2.5 / 2.7 / 1.8 and
+    // 2.5 / 2.6 / 3.4 s, check 1.51 / 1.45 / 1.66 and 1.51 / 1.44 / 1.62,
+    // against 0.870, 0.89 / 0.83, 0.92 / 0.92 / 0.34, 2.6 / 3.2 / 2.2 s
+    // and 1.50 / 1.48 / 1.66 shipped: at most 6%, 16%, 22% and 59% apart,
+    // what one 200 s flight's sampling gives (its ~70 independent stretches
+    // of the persistent part). z's persistent part is an eighth of its
+    // variance (rho(1) 0.13), so its size and time are the least certain.
+    // The bounds leave 1.3-2x on each; z has no common part on either.
     for seed in SEEDS {
         let out = dir.join(format!("fix-noise-{seed}"));
         let run = Command::new(binary("lodestar"))
@@ -133,10 +136,16 @@ fn whole_route_is_honest_on_every_axis_at_two_seeds() {
         )
         .unwrap();
         let flown = &config["fix_noise"];
+        // (key, axis, relative tolerance)
         let mut shipped = vec![("white_scale", 0, 0.1)];
         for axis in 0..3 {
-            shipped.push(("persistent_scale", axis, 0.25));
-            shipped.push(("time_constant_s", axis, 0.5));
+            let z = axis == 2;
+            if !z {
+                shipped.push(("common_scale", axis, 0.3));
+            }
+            shipped.push(("persistent_scale", axis, if z { 0.4 } else { 0.25 }));
+            shipped.push(("time_constant_s", axis, if z { 0.8 } else { 0.5 }));
+            shipped.push(("check_scale", axis, 0.1));
         }
         for (key, axis, tolerance) in shipped {
             let pick = |v: &serde_json::Value| {
@@ -149,8 +158,12 @@ fn whole_route_is_honest_on_every_axis_at_two_seeds() {
             let (want, got) = (pick(flown), pick(model));
             assert!(
                 (got / want - 1.0).abs() <= tolerance,
-                "seed {seed}: measured {got}, shipped {want}: {fit}"
+                "seed {seed}: {key}[{axis}] measured {got}, shipped {want}: {fit}"
             );
         }
+        assert!(
+            num(&model["common_scale"][2]) <= 0.3,
+            "seed {seed}: z needs no common part beyond the bearings': {fit}"
+        );
     }
 }

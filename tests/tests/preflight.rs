@@ -434,6 +434,14 @@ fn a_fix_noise_table_out_of_range_is_refused_naming_the_field() {
             "white_scale = nan\npersistent_scale = [0.8, 0.9, 0.9]\ntime_constant_s = [3.0, 3.0, 3.0]",
             "fix_noise.white_scale = NaN",
         ),
+        (
+            "white_scale = 0.8\ncommon_scale = [0.9, inf, 0.0]\npersistent_scale = [0.8, 0.9, 0.3]\ntime_constant_s = [3.0, 3.0, 3.0]",
+            "fix_noise.common_scale y = inf",
+        ),
+        (
+            "white_scale = 0.8\npersistent_scale = [0.8, 0.9, 0.3]\ntime_constant_s = [3.0, 3.0, 3.0]\ncheck_scale = [1.5, 1.5, 0.0]",
+            "fix_noise.check_scale z = 0",
+        ),
         // A table missing a key is malformed, and says which.
         (
             "white_scale = 1.2\npersistent_scale = [0.8, 0.9, 0.9]",

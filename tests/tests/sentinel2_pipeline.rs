@@ -20,7 +20,9 @@
 //! refined against the template and the model re-measured on the default
 //! world (2026-12-22): 698 fixes, RMSE 6.07 m, ANEES 1.51; with the
 //! refinement sampling the template through its bilinear (re-measured the
-//! same day): 697 fixes, RMSE 6.32 m, ANEES 1.61.
+//! same day): 697 fixes, RMSE 6.32 m, ANEES 1.61; with the model measured
+//! on the position the bearings give on their own (the same day): 701
+//! fixes, RMSE 6.62 m, ANEES 1.22.
 
 use std::path::Path;
 use std::process::Command;
@@ -142,8 +144,9 @@ fn the_sentinel2_scenario_flies_closed_loop_on_real_imagery() {
     // The whole route (682 s, over the clouds and back), on the world the
     // flight above built: issue 13's targets for a world the noise model was
     // not measured on, observed RMSE at most 10 m and ANEES within [0.5, 2].
-    // Measured (2026-12-22, seed 1): 6764 fixes of 6821 frames, 7.21 m,
-    // ANEES 1.23. With the whole-fix check on the refinement's covariance
+    // Measured (2026-12-22, seed 1): 6781 fixes of 6821 frames, 5.82 m,
+    // ANEES 0.76 (with the model on the fix centres: 6764 fixes, 7.21 m,
+    // ANEES 1.23). With the whole-fix check on the refinement's covariance
     // alone, a run of biased fixes at 415-440 s took the estimate 40-60 m
     // off and the check then turned the correct fixes away for 20 s:
     // 10.80 m, ANEES 1.50, which fails here.

@@ -27,6 +27,9 @@ pub struct TickRecord {
     pub fix_counts: (u32, u32),
     /// Standard deviations of the fix's centre, m.
     pub fix_sigma: [f64; 3],
+    /// The position the fix's bearings give on their own and its standard
+    /// deviations at unit white scale (`lodestar_stage::frame_position`).
+    pub frame_fix: Option<([f64; 3], [f64; 3])>,
     /// The fix's inliers as a mask over its frame's matches (an accepted fix only).
     pub fix_inliers: Option<[u64; lodestar_messages::MAX_CORRESPONDENCES / 64]>,
     /// The true camera attitude of this tick's frame, when one was rendered.
@@ -102,6 +105,9 @@ pub struct Trace {
     pub camera: Option<PinholeCamera>,
     /// Correspondences (pixel, landmark) of recent frames whose bound is not computed yet.
     pub pending_matches: BTreeMap<u64, Vec<PixelAndLandmark>>,
+    /// The pkf stage's filter and `fix_noise.white_scale`, for the position
+    /// each fix's bearings give on their own (none: not computed).
+    pub frame_filter: Option<(lodestar_filter::Pkf, f64)>,
 }
 
 /// Frames of correspondences kept waiting for their fix and truth.
@@ -204,6 +210,11 @@ impl Trace {
             r.fix_sigma = std::array::from_fn(|i| f.centre_covariance[i][i].max(0.0).sqrt());
             if f.status == FixStatus::Ok as u32 {
                 r.fix_inliers = Some(f.inlier_mask);
+                r.frame_fix = self.frame_filter.as_ref().and_then(|(pkf, white)| {
+                    let frame = lodestar_stage::bearing_frame(f, pkf, *white);
+                    let (c, p) = lodestar_stage::frame_position(pkf, *white, f, &frame)?;
+                    Some((c.into(), std::array::from_fn(|i| p[(i, i)].sqrt())))
+                });
             }
         }
         self.last_fix_tick = newer(self.last_fix_tick, f.stamp.tick);
@@ -277,7 +288,7 @@ impl Trace {
     pub fn write_csv(&self, path: &std::path::Path) -> std::io::Result<()> {
         use std::fmt::Write as _;
         let mut out = String::from(
-            "tick,x,y,z,vx,vy,vz,ref_x,ref_y,ref_z,est_x,est_y,est_z,est_vx,est_vy,est_vz,pxx,pyy,pzz,fix_status,fix_x,fix_y,fix_z,fix_sx,fix_sy,fix_sz,matches,inliers,crb_sx,crb_sy,crb_sz,crb_pixel_sigma,features,predicted_landmarks,with_candidates,ratio_passed,detection_scale,gated,correct_matches,correct_inliers,matches_ms,fix_ms,estimate_ms,command_ms\n",
+            "tick,x,y,z,vx,vy,vz,ref_x,ref_y,ref_z,est_x,est_y,est_z,est_vx,est_vy,est_vz,pxx,pyy,pzz,fix_status,fix_x,fix_y,fix_z,fix_sx,fix_sy,fix_sz,matches,inliers,crb_sx,crb_sy,crb_sz,crb_pixel_sigma,features,predicted_landmarks,with_candidates,ratio_passed,detection_scale,gated,correct_matches,correct_inliers,matches_ms,fix_ms,estimate_ms,command_ms,frame_x,frame_y,frame_z,frame_sx,frame_sy,frame_sz\n",
         );
         // Shortest text that reads back to the same f64: the trace is exact,
         // so two flights compare bit for bit.
@@ -293,7 +304,7 @@ impl Trace {
             let bound_sigma = |i: usize| b.map(|b| b.0[(i, i)].max(0.0).sqrt());
             let _ = writeln!(
                 out,
-                "{k},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{:.3},{:.3},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+                "{k},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{:.3},{:.3},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
                 opt(t.map(|t| t[0])), opt(t.map(|t| t[1])), opt(t.map(|t| t[2])),
                 opt(t.map(|t| t[3])), opt(t.map(|t| t[4])), opt(t.map(|t| t[5])),
                 opt(r.reference.map(|p| p[0])), opt(r.reference.map(|p| p[1])), opt(r.reference.map(|p| p[2])),
@@ -311,6 +322,9 @@ impl Trace {
                 opt(r.funnel.map(|f| f.scale)), r.gated,
                 u(r.correct.map(|c| c.0)), u(r.correct.map(|c| c.1)),
                 ms(r.hops_ns[0]), ms(r.hops_ns[1]), ms(r.hops_ns[2]), ms(r.e2e_ns),
+                opt(r.frame_fix.map(|f| f.0[0])), opt(r.frame_fix.map(|f| f.0[1])),
+                opt(r.frame_fix.map(|f| f.0[2])), opt(r.frame_fix.map(|f| f.1[0])),
+                opt(r.frame_fix.map(|f| f.1[1])), opt(r.frame_fix.map(|f| f.1[2])),
             );
         }
         std::fs::write(path, out)

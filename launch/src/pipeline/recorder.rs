@@ -142,6 +142,7 @@ impl<'a> Recorder<'a> {
                     config.camera.cx,
                     config.camera.cy,
                 )),
+                frame_filter: Some((config.pkf(), config.fix_noise.white_scale)),
                 ..Trace::default()
             },
             stats: BTreeMap::new(),

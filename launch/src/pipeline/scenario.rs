@@ -156,14 +156,18 @@ pub fn default_config() -> PipelineConfig {
 
 /// The fixes' error model of the default world, measured by `lodestar
 /// fix-noise` (2026-12-22: the default route flown in reverse at seeds 7, 8
-/// and 9, so not on the flight it is used on, with refined matches and the
-/// previous model in the filter): 6071 fixes, `c²` 2.08 / 2.16 / 2.60,
-/// `ρ(1)` 0.39 / 0.41 / 0.32, `τ` 18 / 23 / 17 fixes.
+/// and 9, so not on the flight it is used on, with this model in the
+/// filter; the fit reproduces it within its sampling) on the position each
+/// frame's bearings give on their own: 6114 fixes, `c²` 2.39 / 2.30 / 0.87,
+/// `ρ(1)` 0.35 / 0.37 / 0.13, `τ` 16 / 20 / 7 fixes; the fix centres' own
+/// `c²` 2.26 / 2.18 / 2.74 give `check_scale`.
 pub fn default_fix_noise() -> lodestar_stage::FixNoise {
     lodestar_stage::FixNoise {
-        white_scale: 1.198,
-        persistent_scale: [0.901, 0.938, 0.919],
-        time_constant_s: [2.63, 3.30, 2.99],
+        white_scale: 0.870,
+        common_scale: [0.890, 0.832, 0.0],
+        persistent_scale: [0.917, 0.922, 0.336],
+        time_constant_s: [2.64, 3.17, 2.16],
+        check_scale: Some([1.504, 1.477, 1.655]),
     }
 }
 

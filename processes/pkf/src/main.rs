@@ -11,9 +11,7 @@ use std::collections::VecDeque;
 use std::time::Duration;
 
 use anyhow::{bail, ensure, Result};
-use lodestar_filter::{
-    BearingFrame, BearingNoise, ElevationForm, Estimate, Pkf, ShiftEstimate, ShiftPkf, Timeline,
-};
+use lodestar_filter::{BearingFrame, Estimate, ShiftEstimate, ShiftPkf, Timeline};
 use lodestar_messages::{EstimateMsg, Fix, FixStatus, Stamp, Tick, MAX_BEARINGS};
 use lodestar_stage::prior::{pkf_from_state, pkf_state};
 use lodestar_stage::{
@@ -84,28 +82,18 @@ struct PkfStage {
     timeouts_overrun: u64,
     bearings_accepted: u64,
     bearings_rejected: u64,
+    /// `fix_noise.white_scale`, on the bearings' noise.
+    white_scale: f64,
 }
 
 impl PkfStage {
     fn new(h: &mut Harness) -> Result<Self> {
         let config = h.config().clone();
-        let elevation = match config.pkf_form.as_str() {
-            "paper" => ElevationForm::Paper,
-            _ => ElevationForm::Range,
-        };
-        let pkf = Pkf {
-            model: config.model(),
-            noise: BearingNoise {
-                landmark_sigma: Vector3::from(config.landmark_sigma),
-                // Every camera bearing carries its own tangent noise; these are unused.
-                tan_phi_sigma: 2e-3,
-                tan_lambda_sigma: 2e-3,
-            },
-            elevation,
-        };
+        let pkf = config.pkf();
         let filter = ShiftPkf {
             pkf,
             persistent: config.fix_noise.persistent(),
+            common: config.fix_noise.common(),
         };
         // The launch point is known to within the initial sigmas.
         let (x, sigma) = config.initial_estimate()?;
@@ -143,6 +131,7 @@ impl PkfStage {
             timeouts_overrun: 0,
             bearings_accepted: 0,
             bearings_rejected: 0,
+            white_scale: config.fix_noise.white_scale,
         })
     }
 
@@ -265,7 +254,10 @@ impl PkfStage {
             return Ok(true); // applied already, here or by the predecessor
         }
         if f.status() == Some(FixStatus::Ok) {
-            fill_bearing_frame(&mut self.frame, f);
+            // The noise model's parts scale with what the bearings alone
+            // tell the filter, not with the fix's centre from all its
+            // inliers (docs/accuracy.md, "What the filter takes").
+            fill_bearing_frame(&mut self.frame, f, &self.filter.pkf, self.white_scale);
             match timeline.correct_frame(tick, &self.frame) {
                 Ok(c) => {
                     self.bearings_accepted += c.accepted as u64;

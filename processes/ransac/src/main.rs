@@ -143,7 +143,7 @@ impl Stage for Ransac {
                 // the part that persists is the pkf stage's shift state.
                 let white = config.fix_noise.white_scale;
                 let noise = FixNoise {
-                    pixel_sigma: config.pixel_sigma.max(pose_fix.rms_px) * white,
+                    pixel_sigma: config.pixel_sigma.max(pose_fix.pixel_sigma()) * white,
                     // Shared: the filter adds it once for the whole frame.
                     attitude_sigma: if shared { 0.0 } else { attitude_sigma * white },
                 };

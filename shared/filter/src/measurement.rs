@@ -66,8 +66,9 @@ pub struct BearingFrame {
     /// true direction `d` into the measured `d + d × ω`, rad²; `None` when
     /// the bearings' errors are independent.
     pub attitude_covariance: Option<Matrix3<f64>>,
-    /// Covariance of the fix's camera centre from its own inliers, m²: what
-    /// the persistent part of its error is scaled to ([`crate::ShiftPkf`]);
+    /// The covariance the noise model's parts are scaled to, m²
+    /// ([`crate::ShiftPkf`]): that of the position the frame's bearings give
+    /// on their own at unit white scale (`lodestar_stage::bearing_frame`);
     /// `None` when the frame is not a camera fix or it is unknown.
     pub fix_covariance: Option<Matrix3<f64>>,
 }

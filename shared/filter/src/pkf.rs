@@ -247,6 +247,77 @@ impl Pkf {
             rejected,
         }
     }
+
+    /// The position a frame's bearings give on their own, and its
+    /// covariance: what one frame tells the filter, with no prediction and
+    /// no motion. The pseudo-measurements (eq. 6) are linear in the
+    /// position, so this is their generalised least squares, with each
+    /// pair's `R` (eq. 19) and its attitude rows taken at `near` (the fix's
+    /// centre) and the common attitude error `ω ~ N(0, Σ_ω)` marginalised:
+    /// the information of `(X, ω)` summed over the pairs, `Σ_ω⁻¹` added to
+    /// its `ω` block, inverted, and its position block kept (the Schur
+    /// complement). The noise model of the fixes (`lodestar fix-noise`) is
+    /// measured on this position, because it is what the filter takes.
+    ///
+    /// `None` when fewer than two pairs apply, or their information is
+    /// singular or the result not finite and positive definite (bearings
+    /// that do not fix the position).
+    pub fn frame_position(
+        &self,
+        near: &Vector3<f64>,
+        frame: &BearingFrame,
+    ) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+        let mut at = Estimate {
+            x: SVector::<f64, 6>::zeros(),
+            p: SMatrix::<f64, 6, 6>::zeros(),
+        };
+        at.x.fixed_rows_mut::<3>(0).copy_from(near);
+        let mut info = SMatrix::<f64, 6, 6>::zeros();
+        let mut rhs = SVector::<f64, 6>::zeros();
+        let mut pairs = 0;
+        for b in &frame.bearings {
+            let Ok(m) = self.pseudo_measurement(&at, b) else {
+                continue;
+            };
+            let Some(w) = m.r.try_inverse() else {
+                continue;
+            };
+            let [l_phi, l_lambda] = self.attitude_rows(&at, b);
+            let mut h = SMatrix::<f64, 2, 6>::zeros();
+            h.fixed_view_mut::<2, 3>(0, 0)
+                .copy_from(&m.h.fixed_view::<2, 3>(0, 0));
+            h.fixed_view_mut::<1, 3>(0, 3).copy_from(&l_phi);
+            h.fixed_view_mut::<1, 3>(1, 3).copy_from(&l_lambda);
+            info += h.transpose() * w * h;
+            rhs += h.transpose() * w * m.innovation;
+            pairs += 1;
+        }
+        if pairs < 2 {
+            return None;
+        }
+        let covariance = match &frame.attitude_covariance {
+            Some(sigma) => {
+                let omega = sigma.try_inverse()?;
+                let mut block = info.fixed_view_mut::<3, 3>(3, 3);
+                block += omega;
+                info.try_inverse()?
+            }
+            None => {
+                // Independent bearings: the attitude is not a nuisance.
+                let p = info.fixed_view::<3, 3>(0, 0).into_owned().try_inverse()?;
+                let mut full = SMatrix::<f64, 6, 6>::zeros();
+                full.fixed_view_mut::<3, 3>(0, 0).copy_from(&p);
+                rhs.fixed_rows_mut::<3>(3).fill(0.0);
+                full
+            }
+        };
+        let delta = covariance * rhs;
+        let p = covariance.fixed_view::<3, 3>(0, 0).into_owned();
+        let p = (p + p.transpose()) * 0.5;
+        let position = near + delta.fixed_rows::<3>(0);
+        (position.iter().chain(p.iter()).all(|v| v.is_finite()) && p.cholesky().is_some())
+            .then_some((position, p))
+    }
 }
 
 impl BearingFilter for Pkf {
@@ -328,6 +399,23 @@ mod tests {
         }
     }
 
+    /// The PKF of these tests: landmark noise on every axis, the paper's
+    /// tick and perturbation.
+    fn test_pkf(elevation: ElevationForm) -> Pkf {
+        Pkf {
+            model: MotionModel {
+                dt: 0.1,
+                perturbation_sigma: 0.1,
+            },
+            noise: BearingNoise {
+                landmark_sigma: Vector3::new(0.5, 0.7, 1.1),
+                tan_phi_sigma: 2e-3,
+                tan_lambda_sigma: 3e-3,
+            },
+            elevation,
+        }
+    }
+
     /// A random symmetric positive definite matrix with the given scale.
     fn spd<const N: usize>(rng: &mut impl Rng, scale: f64) -> SMatrix<f64, N, N> {
         let a = SMatrix::<f64, N, N>::from_fn(|_, _| rng.random_range(-1.0..1.0));
@@ -339,18 +427,7 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(15);
         for elevation in [ElevationForm::Paper, ElevationForm::Range] {
             for trial in 0..20 {
-                let pkf = Pkf {
-                    model: MotionModel {
-                        dt: 0.1,
-                        perturbation_sigma: 0.1,
-                    },
-                    noise: BearingNoise {
-                        landmark_sigma: Vector3::new(0.5, 0.7, 1.1),
-                        tan_phi_sigma: 2e-3,
-                        tan_lambda_sigma: 3e-3,
-                    },
-                    elevation,
-                };
+                let pkf = test_pkf(elevation);
                 let truth = Vector3::new(120.0, -40.0, 800.0);
                 let mut p = spd::<6>(&mut rng, 1.0);
                 for i in 0..3 {
@@ -436,5 +513,74 @@ mod tests {
             c.estimate,
             pkf.correct_jointly(&prior, &good, &sigma).estimate
         );
+    }
+
+    #[test]
+    fn a_frame_position_is_the_least_squares_of_its_bearings_alone() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(21);
+        let pkf = test_pkf(ElevationForm::Range);
+        let truth = Vector3::new(120.0, -40.0, 800.0);
+        for trial in 0..20 {
+            let landmarks: Vec<Vector3<f64>> = (0..3 + trial % 8)
+                .map(|_| {
+                    Vector3::new(
+                        truth.x + rng.random_range(-400.0..400.0),
+                        truth.y + rng.random_range(-400.0..400.0),
+                        rng.random_range(0.0..60.0),
+                    )
+                })
+                .collect();
+            let near = truth + Vector3::new(3.0, -2.0, 1.5);
+            let sigma = spd::<3>(&mut rng, 1e-5);
+            let frame = |noise: f64, rng: &mut rand::rngs::StdRng| BearingFrame {
+                bearings: landmarks
+                    .iter()
+                    .map(|l| {
+                        let mut b = Bearing::exact(&truth, l);
+                        b.phi += noise * rng.random_range(-1.0..1.0);
+                        b.lambda += noise * rng.random_range(-1.0..1.0);
+                        b
+                    })
+                    .collect(),
+                attitude_covariance: Some(sigma),
+                fix_covariance: None,
+            };
+            // Exact bearings give back the true position.
+            let (exact, _) = pkf.frame_position(&near, &frame(0.0, &mut rng)).unwrap();
+            assert!((exact - truth).norm() < 1e-6, "trial {trial}: {exact}");
+            // Noisy ones: the generalised least squares of the stacked
+            // pairs, whose noise has the common attitude part, at `near`.
+            let noisy = frame(3e-3, &mut rng);
+            let (got, p) = pkf.frame_position(&near, &noisy).unwrap();
+            let at = Estimate {
+                x: Vector6::new(near.x, near.y, near.z, 0.0, 0.0, 0.0),
+                p: Matrix6::zeros(),
+            };
+            let n = 2 * noisy.bearings.len();
+            let (mut h, mut y) = (DMatrix::zeros(n, 3), DVector::zeros(n));
+            let (mut r, mut l) = (DMatrix::zeros(n, n), DMatrix::zeros(n, 3));
+            for (k, b) in noisy.bearings.iter().enumerate() {
+                let m = pkf.pseudo_measurement(&at, b).unwrap();
+                let att = pkf.attitude_rows(&at, b);
+                h.view_mut((2 * k, 0), (2, 3))
+                    .copy_from(&m.h.fixed_view::<2, 3>(0, 0));
+                y.rows_mut(2 * k, 2).copy_from(&m.innovation);
+                r.view_mut((2 * k, 2 * k), (2, 2)).copy_from(&m.r);
+                l.row_mut(2 * k).copy_from(&att[0]);
+                l.row_mut(2 * k + 1).copy_from(&att[1]);
+            }
+            let sigma = DMatrix::from_column_slice(3, 3, sigma.as_slice());
+            let w = (r + &l * sigma * l.transpose()).try_inverse().unwrap();
+            let cov = (h.transpose() * &w * &h).try_inverse().unwrap();
+            let delta = &cov * h.transpose() * &w * y;
+            let reference = near + Vector3::new(delta[0], delta[1], delta[2]);
+            let reference_p = Matrix3::from_iterator(cov.iter().copied());
+            let dx = (got - reference).norm() / (reference - near).norm();
+            let dp = (p - reference_p).norm() / reference_p.norm();
+            assert!(
+                dx < 1e-6 && dp < 1e-6,
+                "trial {trial}: relative differences x {dx:e}, P {dp:e}"
+            );
+        }
     }
 }

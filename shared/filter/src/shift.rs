@@ -18,13 +18,21 @@
 //! b_{k+1} = a b_k + w_k,   a_i = exp(-Δt / T_i),   E[w wᵀ]_ij = Σ_b,ij (1 - a_i a_j)
 //! ```
 //!
-//! whose stationary covariance is the persistent share of the fix's own
+//! whose stationary covariance is the persistent share of the frame's own
 //! covariance, `Σ_b = S P_fix S` with `S = diag(c_m)`. A bearing then
 //! measures `X + b`: its pseudo-measurement rows (eq. 6) in `b` are its rows
-//! in the position. `c_m` and `T` are measured against truth (`lodestar
-//! fix-noise`), not tuned: `c_m² = c² ρ₀` from the fixes' normalised error
-//! `c²` and its correlation `ρ₀` from one fix to the next, `T` from where
-//! that correlation has fallen to `ρ₀/e` ([`fit_fix_errors`]).
+//! in the position. `P_fix` is the covariance of the position the frame's
+//! bearings give on their own ([`Pkf::frame_position`]), because that is
+//! what the filter takes: the fix's centre from all its inliers is as sure
+//! horizontally but several times surer in height than the eight bearings
+//! the filter gets. The white part has a factor `c_w` on the bearings'
+//! noise, the same on every axis, and per axis a position error common to
+//! the frame's bearings, `c_u` ([`ShiftPkf::common`]), for what an axis has
+//! beyond `c_w`. `c_w`, `c_u`, `c_m` and `T` are measured against truth
+//! (`lodestar fix-noise`), not tuned: from the frames' normalised error,
+//! `c²` and its correlation `ρ₀` from one fix to the next, `c_m² = c² ρ₀`,
+//! `T` from where that correlation has fallen to `ρ₀/e`, the white part
+//! `c²(1 - ρ₀)` split into `c_w` and `c_u` ([`fit_fix_errors`]).
 
 use std::f64::consts::E;
 
@@ -125,6 +133,13 @@ pub struct ShiftPkf {
     pub pkf: Pkf,
     /// The persistent error's model.
     pub persistent: PersistentError,
+    /// `c_u` per world axis: the part of a frame's error that is new at
+    /// every frame but common to all of its bearings, beyond what their own
+    /// noise gives, over the frame's own sigma (0: none). A position error
+    /// `u ~ N(0, S_u P_fix S_u)`, `S_u = diag(c_u)`, drawn anew for each
+    /// frame: the bearings' noise has one factor for every axis, and this
+    /// is what an axis needs beyond it.
+    pub common: Vector3<f64>,
 }
 
 impl ShiftPkf {
@@ -164,16 +179,19 @@ impl ShiftPkf {
     }
 
     /// The frame's bearings in one update of the state augmented with the
-    /// frame's attitude error `ω` (as [`Pkf::correct_jointly`]), each pair
-    /// with rows `[H_k  0  H_k,pos  L_k]` in `(X, V, b, ω)`. The frame's fix
-    /// covariance first sets the shift's level `Σ_b = S P_fix S`; at the
-    /// first fix it is also the shift's covariance.
+    /// frame's attitude error `ω` (as [`Pkf::correct_jointly`]) and its
+    /// common white error `u` (see [`ShiftPkf::common`]), each pair with
+    /// rows `[H_k  0  H_k,pos  L_k  H_k,pos]` in `(X, V, b, ω, u)`. The
+    /// frame's fix covariance first sets the shift's level `Σ_b = S P_fix S`
+    /// and the common error's `S_u P_fix S_u`; at the first fix the level is
+    /// also the shift's covariance.
     pub fn correct_frame(
         &self,
         prior: &ShiftEstimate,
         frame: &BearingFrame,
     ) -> Correction<ShiftEstimate> {
         let mut start = *prior;
+        let mut common = Matrix3::zeros();
         if let Some(fix) = frame.fix_covariance {
             let s = Matrix3::from_diagonal(&self.persistent.scale);
             let level = s * fix * s;
@@ -181,14 +199,17 @@ impl ShiftPkf {
                 start.p.fixed_view_mut::<3, 3>(6, 6).copy_from(&level);
             }
             start.level = level;
+            let s_u = Matrix3::from_diagonal(&self.common);
+            common = s_u * fix * s_u;
         }
         let seen = start.seen();
-        let mut delta = SVector::<f64, 12>::zeros();
-        let mut p = SMatrix::<f64, 12, 12>::zeros();
+        let mut delta = SVector::<f64, 15>::zeros();
+        let mut p = SMatrix::<f64, 15, 15>::zeros();
         p.fixed_view_mut::<9, 9>(0, 0).copy_from(&start.p);
         if let Some(sigma) = &frame.attitude_covariance {
             p.fixed_view_mut::<3, 3>(9, 9).copy_from(sigma);
         }
+        p.fixed_view_mut::<3, 3>(12, 12).copy_from(&common);
         let mut accepted = 0;
         let mut rejected = Vec::new();
         for (i, b) in frame.bearings.iter().enumerate() {
@@ -200,12 +221,14 @@ impl ShiftPkf {
                 }
             };
             let [l_phi, l_lambda] = self.pkf.attitude_rows(&seen, b);
-            let mut h = SMatrix::<f64, 2, 12>::zeros();
+            let mut h = SMatrix::<f64, 2, 15>::zeros();
             h.fixed_view_mut::<2, 6>(0, 0).copy_from(&m.h);
             h.fixed_view_mut::<2, 3>(0, 6)
                 .copy_from(&m.h.fixed_view::<2, 3>(0, 0));
             h.fixed_view_mut::<1, 3>(0, 9).copy_from(&l_phi);
             h.fixed_view_mut::<1, 3>(1, 9).copy_from(&l_lambda);
+            h.fixed_view_mut::<2, 3>(0, 12)
+                .copy_from(&m.h.fixed_view::<2, 3>(0, 0));
             // m_k - H_k (X~ + b~), less what the pairs before it explain.
             let innovation = m.innovation - h * delta;
             match joseph_step(&delta, &p, &h, &innovation, &m.r) {
@@ -278,9 +301,14 @@ pub struct FixErrorFit {
     pub rho1: Vector3<f64>,
     /// The integrated autocorrelation time `1 + 2 Σ ρ(L)`, ticks.
     pub tau_ticks: Vector3<f64>,
-    /// `c_w`: the white part's sigma factor, `sqrt(mean over axes of c² (1 - ρ₀))`
-    /// (the bearings' noise has one factor for every axis).
+    /// The white part's sigma factor per axis, `sqrt(c² (1 - ρ₀))`.
+    pub white: Vector3<f64>,
+    /// `c_w`: the bearings' factor, the least of [`FixErrorFit::white`]
+    /// (their noise has one factor for every axis).
     pub white_scale: f64,
+    /// `c_u`: what each axis's white part needs beyond `c_w`, common to a
+    /// frame's bearings, `sqrt(white² - c_w²)` ([`ShiftPkf::common`]).
+    pub common_scale: Vector3<f64>,
     /// `c_m = sqrt(c² ρ₀)` and `T`, where `ρ` falls to `ρ₀ / e`, per axis.
     pub persistent: PersistentError,
 }
@@ -311,7 +339,7 @@ pub fn fit_fix_errors(samples: &[FixSample], dt: f64) -> Option<FixErrorFit> {
     let span = (last - first) as usize + 1;
     let (mut c2, mut rho1, mut tau) = (Vector3::zeros(), Vector3::zeros(), Vector3::zeros());
     let (mut scale, mut time_constant) = (Vector3::zeros(), Vector3::repeat(dt));
-    let mut white = 0.0;
+    let mut white = Vector3::zeros();
     for axis in 0..3 {
         // z by tick, NaN where there was no fix.
         let mut z = vec![f64::NAN; span];
@@ -354,7 +382,7 @@ pub fn fit_fix_errors(samples: &[FixSample], dt: f64) -> Option<FixErrorFit> {
         }
         rho1[axis] = first;
         tau[axis] = 1.0 + 2.0 * area;
-        white += c2[axis] * (1.0 - first) / 3.0;
+        white[axis] = (c2[axis] * (1.0 - first)).sqrt();
         if first >= MIN_SHARE {
             scale[axis] = (c2[axis] * first).sqrt();
             // A Gauss-Markov part has ρ(L) = ρ(1) exp(-(L - 1) Δt / T): it
@@ -365,12 +393,15 @@ pub fn fit_fix_errors(samples: &[FixSample], dt: f64) -> Option<FixErrorFit> {
             time_constant[axis] = (dt * lags).max(dt);
         }
     }
+    let white_scale = white.min();
     Some(FixErrorFit {
         fixes: samples.len(),
         c2,
         rho1,
         tau_ticks: tau,
-        white_scale: white.sqrt(),
+        white,
+        white_scale,
+        common_scale: white.map(|w| (w * w - white_scale * white_scale).max(0.0).sqrt()),
         persistent: PersistentError {
             scale,
             time_constant_s: time_constant,
@@ -428,8 +459,16 @@ mod tests {
             let ti = fit.persistent.time_constant_s[i];
             assert!((ti / t[i] - 1.0).abs() < 0.2, "axis {i}: T {ti}, {fit:?}");
         }
-        let w = (white.component_mul(&white).sum() / 3.0).sqrt();
-        assert!((fit.white_scale / w - 1.0).abs() < 0.1, "{fit:?}");
+        // The bearings take the least white part (y's 1.2); the common
+        // part tops each axis up to its own.
+        assert!((fit.white_scale / white.min() - 1.0).abs() < 0.1, "{fit:?}");
+        for i in 0..3 {
+            let w = fit.white[i];
+            assert!((w / white[i] - 1.0).abs() < 0.1, "axis {i}: {fit:?}");
+            let topped = (fit.white_scale.powi(2) + fit.common_scale[i].powi(2)).sqrt();
+            assert!((topped / w - 1.0).abs() < 1e-9, "axis {i}: {fit:?}");
+        }
+        assert_eq!(fit.common_scale.y, 0.0, "{fit:?}");
     }
 
     #[test]

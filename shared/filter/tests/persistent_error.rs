@@ -4,7 +4,11 @@
 //! and each frame turned by its own attitude error and each bearing by its
 //! own pixel noise: the shift filter, which models the persistent part, must
 //! be unbiased with an honest covariance; the PKF's joint update, which takes
-//! each frame's error as new, must not be (so the test can tell).
+//! each frame's error as new, must not be (so the test can tell). And frames
+//! that are, besides, each seen from a position moved by a white error
+//! common to their bearings (larger on some axes than the bearings' own
+//! noise gives): the shift filter with that common part must stay honest,
+//! and without it must not.
 
 use lodestar_filter::{
     Bearing, BearingFilter, BearingFrame, BearingNoise, ElevationForm, Estimate, PersistentError,
@@ -58,7 +62,8 @@ fn tan_sigma(d: &Vector3<f64>, sigma: f64) -> [f64; 2] {
 }
 
 /// One frame of eight bearings from `seen` (the true position plus the
-/// shift), all turned by one attitude error and each by its own noise.
+/// shift, and the common error), all turned by one attitude error and each
+/// by its own noise.
 fn frame(rng: &mut impl Rng, seen: &Vector3<f64>) -> BearingFrame {
     let attitude = Matrix3::from_diagonal(&Vector3::from(ATTITUDE_SIGMA).map(|s| s * s));
     let turn = Rotation3::new(Vector3::from(ATTITUDE_SIGMA).component_mul(&normal3(rng)));
@@ -87,17 +92,47 @@ fn frame(rng: &mut impl Rng, seen: &Vector3<f64>) -> BearingFrame {
     }
 }
 
-/// Mean position NEES (after [`SETTLE`]) and mean error over every flight,
-/// for the shift filter (`shift`) or the PKF's joint update alone.
-fn monte_carlo(shift: bool) -> (f64, Vector3<f64>) {
+/// `c_u` of the second case: a white error common to a frame's bearings,
+/// four of the frame's own sigmas across track and two along it, none in
+/// height (white, so the filter averages it over many frames: it has to be
+/// large to show against the persistent part).
+const COMMON: Vector3<f64> = Vector3::new(2.0, 4.0, 0.0);
+
+/// Which filter a Monte Carlo flight runs, and whether its frames carry the
+/// common white error.
+#[derive(Clone, Copy, PartialEq)]
+enum Case {
+    /// The shift filter on frames with the persistent part only.
+    Shift,
+    /// The PKF's joint update alone on the same frames.
+    JointOnly,
+    /// The shift filter modelling the common part, on frames with both.
+    ShiftWithCommon,
+    /// The shift filter blind to the common part, on frames with both.
+    ShiftBlindToCommon,
+}
+
+/// Mean position NEES (after [`SETTLE`]) and mean error over every flight.
+fn monte_carlo(case: Case) -> (f64, Vector3<f64>) {
     let plain = pkf();
+    let with_common = matches!(case, Case::ShiftWithCommon | Case::ShiftBlindToCommon);
     let filter = ShiftPkf {
         pkf: plain,
         persistent: PERSISTENT,
+        common: if case == Case::ShiftWithCommon {
+            COMMON
+        } else {
+            Vector3::zeros()
+        },
     };
     let model = plain.model;
     let a = (-model.dt / 4.0f64).exp();
     let level = Vector3::from(FIX_SIGMA).component_mul(&PERSISTENT.scale);
+    let common = if with_common {
+        Vector3::from(FIX_SIGMA).component_mul(&COMMON)
+    } else {
+        Vector3::zeros()
+    };
     let mut rng = rand::rngs::StdRng::seed_from_u64(5);
     let (mut nees, mut mean_error, mut count) = (0.0, Vector3::zeros(), 0.0);
     for _ in 0..FLIGHTS {
@@ -111,13 +146,14 @@ fn monte_carlo(shift: bool) -> (f64, Vector3<f64>) {
         let (mut plain_state, mut shift_state) = (start, ShiftEstimate::new(&start));
         for k in 0..TICKS {
             let position = truth.fixed_rows::<3>(0).into_owned();
-            let f = frame(&mut rng, &(position + b));
-            let estimate = if shift {
-                shift_state = filter.correct_frame(&shift_state, &f).estimate;
-                shift_state.estimate()
-            } else {
+            let u = common.component_mul(&normal3(&mut rng));
+            let f = frame(&mut rng, &(position + b + u));
+            let estimate = if case == Case::JointOnly {
                 plain_state = plain.correct_frame(&plain_state, &f).estimate;
                 plain_state
+            } else {
+                shift_state = filter.correct_frame(&shift_state, &f).estimate;
+                shift_state.estimate()
             };
             if k >= SETTLE {
                 let e = estimate.position() - position;
@@ -141,8 +177,8 @@ fn monte_carlo(shift: bool) -> (f64, Vector3<f64>) {
 
 #[test]
 fn the_shift_filter_is_consistent_when_fix_errors_persist() {
-    let (nees, mean_error) = monte_carlo(true);
-    let (joint, _) = monte_carlo(false);
+    let (nees, mean_error) = monte_carlo(Case::Shift);
+    let (joint, _) = monte_carlo(Case::JointOnly);
     eprintln!("NEES shift {nees:.3}, mean error {mean_error:?}; joint update alone {joint:.2}");
     // The mean of χ²₃ over 40 flights of 200 ticks whose errors are
     // correlated over ~40 ticks (the shift's 4 s): about 200 independent
@@ -163,5 +199,29 @@ fn the_shift_filter_is_consistent_when_fix_errors_persist() {
     assert!(
         joint > 2.0 * nees,
         "the joint update alone must look overconfident: NEES {joint:.1}"
+    );
+}
+
+#[test]
+fn the_shift_filter_is_consistent_when_a_frame_shares_a_white_error() {
+    let (nees, mean_error) = monte_carlo(Case::ShiftWithCommon);
+    let (blind, _) = monte_carlo(Case::ShiftBlindToCommon);
+    eprintln!(
+        "NEES with the common part {nees:.3}, mean error {mean_error:?}; blind to it {blind:.2}"
+    );
+    // As above: ~200 independent draws of a mean 3, standard deviation ~0.2.
+    assert!(
+        (2.4..=3.6).contains(&nees),
+        "shift filter with the common part: mean position NEES {nees:.2}, expected 3"
+    );
+    assert!(
+        mean_error.norm() < 1.0,
+        "shift filter with the common part: mean error {mean_error:?}"
+    );
+    // Blind to it, the filter takes each frame as far surer than it is
+    // (measured: 5.2); 4 is well past the bounds above.
+    assert!(
+        blind > 4.0,
+        "the filter blind to the common part must look overconfident: NEES {blind:.1}"
     );
 }

@@ -325,7 +325,14 @@ impl Messages {
                     timeline.advance(&Vector3::zeros());
                 }
                 if f.status() == Some(FixStatus::Ok) {
-                    let frame = bearing_frame(&f);
+                    let frame = bearing_frame(&f, &filter(), 1.0);
+                    if let Some(p) = frame.fix_covariance {
+                        assert!(
+                            p.iter().all(|v| v.is_finite()) && p.cholesky().is_some(),
+                            "a validated fix's bearings gave a covariance that is not \
+                             positive definite: {p:?}"
+                        );
+                    }
                     if let Ok(c) = timeline.correct_frame(f.stamp.tick, &frame) {
                         assert_finite("a validated fix", &c.estimate);
                     }

@@ -91,6 +91,23 @@ pub struct PoseFix {
 }
 
 impl PoseFix {
+    /// The pixel noise per image axis the inliers' residuals show, px: their
+    /// sum of squares over its degrees of freedom (two per inlier less the
+    /// pose's six), the variance the refinement's covariance is scaled by.
+    /// Not `rms_px`, the RMS of the residuals' length, which is `√2` times
+    /// larger on many inliers and only `√(8/7)` on seven, so that bearings
+    /// given it as their noise would be surer of few-inlier fixes than of
+    /// many-inlier ones. 0 with six inliers or fewer.
+    pub fn pixel_sigma(&self) -> f64 {
+        let n = self.inliers.len() as f64;
+        let dof = 2.0 * n - 6.0;
+        if dof > 0.0 {
+            self.rms_px * (n / dof).sqrt()
+        } else {
+            0.0
+        }
+    }
+
     /// Covariance of the attitude's error as a small world-frame rotation,
     /// rad²: the refinement perturbs `A ← exp([ω]×) A`, so a world direction
     /// `d = Aᵀ r` of a ray `r` moves by `d × (Aᵀ ω)`; `None` when undetermined.

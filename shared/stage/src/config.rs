@@ -163,7 +163,8 @@ pub struct PipelineConfig {
     /// `refine_matches`; `lodestar_mapdb::refine`).
     #[serde(default)]
     pub refine_matches: bool,
-    /// Pixel noise assumed by the gate and the bearing noise, px.
+    /// Pixel noise assumed by the gate, and the least a bearing's own noise
+    /// is (where a fix's residuals show more, theirs: `PoseFix::pixel_sigma`), px.
     pub pixel_sigma: f64,
     /// Map landmark errors, m.
     pub landmark_sigma: [f64; 3],
@@ -386,21 +387,34 @@ impl MavlinkConfig {
     }
 }
 
-/// The camera fixes' error against their own centre covariance `P_fix`
-/// (docs/accuracy.md, "The noise model"): a part new at every frame, carried
-/// by the bearings' noise, and per world axis a part the same landmarks
-/// carry from frame to frame, carried by the PKF as a Gauss-Markov shift
-/// (`lodestar_filter::ShiftPkf`). Measured against truth by `lodestar
-/// fix-noise`, which prints this table.
+/// The camera fixes' error (docs/accuracy.md, "The noise model"), relative
+/// to the covariance `P_fix` of the position each frame's bearings give on
+/// their own (`lodestar_stage::frame_position`: what the filter takes):
+/// a part new at every frame, carried by the bearings' noise (`c_w`, one
+/// factor for every axis) and per world axis by a position error common to
+/// the frame's bearings (`c_u`), and per world axis a part the same
+/// landmarks carry from frame to frame, carried by the PKF as a
+/// Gauss-Markov shift (`lodestar_filter::ShiftPkf`). Measured against truth
+/// by `lodestar fix-noise`, which prints this table.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FixNoise {
     /// `c_w`: factor on the sigma of the bearings' own and shared noise.
     pub white_scale: f64,
-    /// `c_m` per axis x, y, z: the persistent part's sigma over the fix's own (0: none).
+    /// `c_u` per axis x, y, z: the white part beyond `c_w`, common to a
+    /// frame's bearings, over the frame's own sigma (0: none; the default
+    /// when the table has none).
+    #[serde(default)]
+    pub common_scale: [f64; 3],
+    /// `c_m` per axis x, y, z: the persistent part's sigma over the frame's own (0: none).
     pub persistent_scale: [f64; 3],
     /// `T` per axis x, y, z: the persistent part's correlation time, s.
     pub time_constant_s: [f64; 3],
+    /// Per axis x, y, z: the fix centre's whole error over the centre's own
+    /// sigma (from all its inliers), for the ransac stage's check of the fix
+    /// against the prediction. Without it, `sqrt(c_w² + c_u² + c_m²)`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub check_scale: Option<[f64; 3]>,
 }
 
 impl FixNoise {
@@ -412,13 +426,24 @@ impl FixNoise {
         }
     }
 
-    /// A fix's whole error over its own sigma per axis, `sqrt(c_w² + c_m²)`:
-    /// the white and the persistent part together, as the prediction sees
-    /// a fix it has no shift estimate for.
+    /// `c_u` as the filter takes it.
+    pub fn common(&self) -> nalgebra::Vector3<f64> {
+        self.common_scale.into()
+    }
+
+    /// A fix centre's whole error over its own sigma per axis, as the
+    /// prediction sees a fix it has no shift estimate for: `check_scale`,
+    /// or `sqrt(c_w² + c_u² + c_m²)`.
     pub fn total_scale(&self) -> nalgebra::Vector3<f64> {
-        nalgebra::Vector3::from_fn(|i, _| {
-            (self.white_scale.powi(2) + self.persistent_scale[i].powi(2)).sqrt()
-        })
+        match self.check_scale {
+            Some(c) => c.into(),
+            None => nalgebra::Vector3::from_fn(|i, _| {
+                (self.white_scale.powi(2)
+                    + self.common_scale[i].powi(2)
+                    + self.persistent_scale[i].powi(2))
+                .sqrt()
+            }),
+        }
     }
 
     /// Each number finite and within what a fix's error can be.
@@ -429,10 +454,17 @@ impl FixNoise {
                 self.white_scale
             );
         }
-        for (axis, (&c, &t)) in ["x", "y", "z"]
-            .iter()
-            .zip(self.persistent_scale.iter().zip(&self.time_constant_s))
-        {
+        for (i, axis) in ["x", "y", "z"].iter().enumerate() {
+            let u = self.common_scale[i];
+            if !(u.is_finite() && (0.0..=1000.0).contains(&u)) {
+                bail!("fix_noise.common_scale {axis} = {u}: must be within 0..=1000");
+            }
+            if let Some(k) = self.check_scale.map(|c| c[i]) {
+                if !(k.is_finite() && (0.1..=1000.0).contains(&k)) {
+                    bail!("fix_noise.check_scale {axis} = {k}: must be within 0.1..=1000");
+                }
+            }
+            let (c, t) = (self.persistent_scale[i], self.time_constant_s[i]);
             if !(c.is_finite() && (0.0..=1000.0).contains(&c)) {
                 bail!("fix_noise.persistent_scale {axis} = {c}: must be within 0..=1000");
             }
@@ -738,6 +770,26 @@ impl PipelineConfig {
         lodestar_flight::MotionModel {
             dt: self.dt,
             perturbation_sigma: self.perturbation_sigma,
+        }
+    }
+
+    /// The PKF the pkf stage flies (eq. 2, 3 and 6 with this run's motion
+    /// model, landmark noise and elevation form); the evaluator takes each
+    /// frame's bearings through the same one.
+    pub fn pkf(&self) -> lodestar_filter::Pkf {
+        let elevation = match self.pkf_form.as_str() {
+            "paper" => lodestar_filter::ElevationForm::Paper,
+            _ => lodestar_filter::ElevationForm::Range,
+        };
+        lodestar_filter::Pkf {
+            model: self.model(),
+            noise: lodestar_filter::BearingNoise {
+                landmark_sigma: nalgebra::Vector3::from(self.landmark_sigma),
+                // Every camera bearing carries its own tangent noise; these are unused.
+                tan_phi_sigma: 2e-3,
+                tan_lambda_sigma: 2e-3,
+            },
+            elevation,
         }
     }
 

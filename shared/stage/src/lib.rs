@@ -25,7 +25,7 @@ pub use config::{
     CameraConfig, FixNoise, FoxgloveConfig, MavlinkConfig, Mode, PipelineConfig, ReplayConfig,
     StagePriorities,
 };
-pub use fix::{bearing_frame, fill_bearing_frame};
+pub use fix::{bearing_frame, fill_bearing_frame, frame_position};
 pub use harness::{main_of, Context, Flow, Harness, Stage, StageArgs};
 pub use metrics::{Metrics, StageRecord};
 pub use sequence::FrameSequence;
