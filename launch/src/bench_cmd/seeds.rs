@@ -4,9 +4,14 @@
 //! noise, the wind and the image noise; the route, the world and the map
 //! stay. Each flight's `report.json` gives its fix error, observed RMSE,
 //! ANEES and per-axis NEES with the 95% bounds an honest filter keeps over
-//! that flight (`lodestar_stats::consistency`); the flights are independent,
-//! so their NEES pooled has bounds narrower by the square root of their
-//! number. Prints the table, writes `seeds.json` and each flight under
+//! that flight (`lodestar_stats::consistency`); the flights' noise is
+//! independent, so their NEES pooled has bounds narrower by the square root
+//! of their number. Their ground is not: every seed flies the same world,
+//! whose orthophotos' difference is most of the fixes' persistent error (a
+//! quarter to a third of a fix's error variance is the same at every seed
+//! on the default route; docs/accuracy.md, "What the filter takes"), so the
+//! pooled bounds are those of the seeds' noise on this one stretch of
+//! ground. Prints the table, writes `seeds.json` and each flight under
 //! `OUT/seed-S/`.
 
 use std::path::{Path, PathBuf};
@@ -119,6 +124,29 @@ impl Flight {
     }
 }
 
+/// How many flights met each target.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct OnTarget {
+    /// ANEES within [`ANEES_TARGET`].
+    pub anees: usize,
+    /// Every axis within [`AXIS_TARGET`].
+    pub axes: usize,
+    /// ANEES within the flight's own honest bounds.
+    pub own_bounds: usize,
+}
+
+impl OnTarget {
+    /// The counts over `flights`.
+    pub fn of(flights: &[Flight]) -> Self {
+        let count = |p: fn(&Flight) -> bool| flights.iter().filter(|f| p(f)).count();
+        Self {
+            anees: count(Flight::anees_on_target),
+            axes: count(Flight::axes_on_target),
+            own_bounds: count(Flight::within_own_bounds),
+        }
+    }
+}
+
 /// The flights' NEES pooled: the mean over all their samples, and the 95%
 /// bounds of an honest filter's, from the independent samples they hold
 /// together (`Σ samples / τ`).
@@ -166,7 +194,7 @@ pub fn run(args: &SeedsArgs) -> Result<()> {
     }
     let (pooled, pooled_bounds) = pooled_anees(&flights);
     print!("{}", table(&flights, pooled, pooled_bounds));
-    let count = |p: fn(&Flight) -> bool| flights.iter().filter(|f| p(f)).count();
+    let on_target = OnTarget::of(&flights);
     let json = json!({
         "scenario": args.scenario.as_ref().map(|p| p.display().to_string()),
         "duration_s": (!args.whole_route).then_some(args.duration),
@@ -181,9 +209,9 @@ pub fn run(args: &SeedsArgs) -> Result<()> {
             "nees_samples": f.samples,
             "nees_correlation_ticks": f.correlation_ticks,
         })).collect::<Vec<_>>(),
-        "anees_on_target": count(Flight::anees_on_target),
-        "axes_on_target": count(Flight::axes_on_target),
-        "within_own_bounds": count(Flight::within_own_bounds),
+        "anees_on_target": on_target.anees,
+        "axes_on_target": on_target.axes,
+        "within_own_bounds": on_target.own_bounds,
         "pooled_anees": pooled,
         "pooled_anees_bounds95": [pooled_bounds.0, pooled_bounds.1],
         "mean_position_rmse_observed_m":
@@ -223,18 +251,18 @@ fn table(flights: &[Flight], pooled: f64, bounds: (f64, f64)) -> String {
         );
     }
     let n = flights.len();
-    let count = |p: fn(&Flight) -> bool| flights.iter().filter(|f| p(f)).count();
+    let on_target = OnTarget::of(flights);
     s += &format!(
         "ANEES in [{}, {}]: {} of {n}; every axis in [{}, {}]: {} of {n}; \
          inside its own honest bounds: {} of {n}\n\
          pooled ANEES {pooled:.3} (an honest filter's 95% over these flights: {:.3}-{:.3})\n",
         ANEES_TARGET.0,
         ANEES_TARGET.1,
-        count(Flight::anees_on_target),
+        on_target.anees,
         AXIS_TARGET.0,
         AXIS_TARGET.1,
-        count(Flight::axes_on_target),
-        count(Flight::within_own_bounds),
+        on_target.axes,
+        on_target.own_bounds,
         bounds.0,
         bounds.1,
     );
