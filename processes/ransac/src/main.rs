@@ -1,7 +1,8 @@
 //! `lodestar-ransac`: gates each frame's correspondences with the predicted
 //! pose, runs P3P-RANSAC with adaptive N (uniform sampling; SPRT verification
 //! only on frames with many matches) and least-squares refinement, rejects
-//! a fix that contradicts the prediction, and publishes the pose and the
+//! a fix that contradicts the prediction (after ten in a row, takes the
+//! next unchecked: the prediction is lost), and publishes the pose and the
 //! bearings of a spread of its inliers with their noise (paper sec. 2, 5).
 //! Every frame gets an answer, a failed one with its reason.
 
@@ -21,6 +22,16 @@ use nalgebra::{Vector2, Vector3};
 /// Fewest correspondences on which RANSAC verifies models with SPRT (see `step`).
 const SPRT_MIN_MATCHES: usize = 200;
 
+/// After this many fixes in a row contradict the prediction, the next one is
+/// taken without that check. The check passes all but one fix in a thousand
+/// of a filter that is right (`PoseOptions::fix_confidence`), so ten in a
+/// row say the prediction is lost: after a run of wrong fixes has pulled it
+/// off, the check would otherwise turn the right ones away until the
+/// prediction's covariance has grown to reach them (18-23 s measured at the
+/// map's edge; docs/accuracy.md, "Taken back after ten contradictions").
+/// The filter's own update, not this stage, then weighs the fix.
+const RECOVER_AFTER: u32 = 10;
+
 struct Ransac {
     camera: PinholeCamera,
     matches: Input<Matches>,
@@ -32,6 +43,11 @@ struct Ransac {
     /// ahead would otherwise lock the frame sequence or the guide on it.
     window: TickWindow,
     by_status: [u64; 4],
+    /// Fixes in a row that contradicted the prediction (frames without a
+    /// fix in between do not break the run; an accepted fix does).
+    contradicted: u32,
+    /// Fixes taken without the check after [`RECOVER_AFTER`] contradictions.
+    recoveries: u64,
     /// The frame's pixels and landmarks, the estimator's vectors and the
     /// bearing picker's: kept from frame to frame, so a warm loop does not
     /// allocate.
@@ -57,6 +73,8 @@ impl Ransac {
             sequence: FrameSequence::new(frame_every),
             window: TickWindow::new(h.config()),
             by_status: [0; 4],
+            contradicted: 0,
+            recoveries: 0,
             // A frame brings at most MAX_CORRESPONDENCES matches.
             pixels: Vec::with_capacity(MAX_CORRESPONDENCES),
             points: Vec::with_capacity(MAX_CORRESPONDENCES),
@@ -106,6 +124,7 @@ impl Stage for Ransac {
             // world (docs/accuracy.md, "The fix checked against the
             // prediction with its whole error").
             fix_error_scale: config.fix_noise.total_scale(),
+            check_fix: self.contradicted < RECOVER_AFTER,
             ..PoseOptions::default()
         };
         // Uniform sampling: PROSAC on the ratio-test order lost 41-116 of 272
@@ -131,6 +150,15 @@ impl Stage for Ransac {
             &options,
             prior.as_ref(),
         );
+        match &estimated {
+            Ok(_) if !options.check_fix => self.recoveries += 1,
+            Ok(_) => {}
+            Err(PoseError::ContradictsPrediction { .. }) => self.contradicted += 1,
+            Err(_) => {}
+        }
+        if estimated.is_ok() {
+            self.contradicted = 0;
+        }
         match estimated {
             Ok(pose_fix) => {
                 let a = pose_fix.pose.rotation;
@@ -219,6 +247,7 @@ impl Stage for Ransac {
             "too_few_matches": self.by_status[1],
             "no_consensus": self.by_status[2],
             "contradicts_prediction": self.by_status[3],
+            "recovered_after_contradictions": self.recoveries,
         })
     }
 }

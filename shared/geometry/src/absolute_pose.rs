@@ -39,6 +39,9 @@ pub struct PoseOptions {
     pub gate_confidence: f64,
     /// Confidence of the whole-fix check against the prediction.
     pub fix_confidence: f64,
+    /// Whether a fix is checked against the prediction at all (when there
+    /// is one; its correspondences are gated by it either way).
+    pub check_fix: bool,
     /// The fix centre's error over the refinement's own sigma, per world
     /// axis, for that check: what a noise model measured against truth says
     /// a fix's error is (1: the refinement's covariance as it is).
@@ -60,6 +63,7 @@ impl Default for PoseOptions {
             gate_confidence: 0.95,
             // A rejected fix is a lost measurement: only reject what is very unlikely.
             fix_confidence: 0.999,
+            check_fix: true,
             fix_error_scale: Vector3::repeat(1.0),
             refine: RefineOptions::default(),
             scoring: Scoring::F32Lanes,
@@ -675,7 +679,7 @@ fn finish(
     let covariance = refinement.covariance;
 
     let prior_mahalanobis_sq = match prior {
-        Some(prior) => {
+        Some(prior) if options.check_fix => {
             let scale = nalgebra::Matrix3::from_diagonal(&options.fix_error_scale);
             let fix_cov = scale
                 * refinement
@@ -689,7 +693,7 @@ fn finish(
                 options.fix_confidence,
             )?)
         }
-        None => None,
+        _ => None,
     };
 
     Ok(PoseFix {

@@ -313,3 +313,36 @@ fn the_fix_check_takes_the_fix_error_scale() {
         );
     }
 }
+
+/// With `check_fix` off (the ransac stage's recovery after a run of
+/// contradictions), a fix the prediction contradicts is returned, the same
+/// fix, with no distance from the prediction; with it on, it is refused.
+#[test]
+fn a_fix_the_prediction_contradicts_is_taken_when_the_check_is_off() {
+    let s = scene();
+    let mut prior = honest_prior(&s.truth);
+    // 25 m off with a 2 m sigma: every correspondence still passes the
+    // gate (its radius grows with the distance to the ground), the fix's
+    // centre does not pass the check.
+    prior.pose.centre += Vector3::new(25.0, 0.0, 0.0);
+    prior.centre_covariance = Matrix3::identity() * 4.0;
+    let with = |check_fix: bool| {
+        let options = PoseOptions {
+            check_fix,
+            ..PoseOptions::default()
+        };
+        estimate_pose(&s.camera, &s.pixels, &s.points, &options, Some(&prior))
+    };
+    let e = with(true).unwrap_err();
+    assert!(
+        matches!(e, PoseError::ContradictsPrediction { .. }),
+        "{e:?}"
+    );
+    let fix = with(false).unwrap();
+    assert!(fix.prior_mahalanobis_sq.is_none());
+    // Where the frame puts it (the scene's noise leaves a fix 2-4 m from the
+    // truth), not pulled towards the prediction 25 m away.
+    let off = (fix.pose.centre - s.truth.centre).norm();
+    assert!(off < 5.0, "{off} m from the truth");
+    assert!((fix.pose.centre - prior.pose.centre).norm() > 20.0);
+}
